@@ -541,8 +541,9 @@ def _merge_setup(given: Mapping[str, Any], stored: Mapping[str, Any], source: st
         if value == defaults[key] or value is None:
             continue
         if key == "model":
-            conflicts = {k: (v, stored.get("model", {}).get(k)) for k, v in value.items()
-                         if stored.get("model", {}).get(k) != v}
+            # a field the checkpoint predates (e.g. ego_status_input) reads as its default
+            stored_model = DiffAdapterConfig.from_dict(stored.get("model", {})).to_dict()
+            conflicts = {k: (v, stored_model.get(k)) for k, v in value.items() if stored_model.get(k) != v}
             if conflicts:
                 raise CheckpointError(f"{source}: model settings {conflicts} (given, checkpoint) contradict the "
                                       f"checkpoint; leave them out to use the checkpoint's")

@@ -137,3 +137,18 @@ def test_ego_status_option_trains_on_the_status_features_and_round_trips(agent, 
     loaded.initialize()
     assert loaded.model.config.ego_status_input is True
     np.testing.assert_array_equal(loaded.compute_trajectories([_input()]), extended.compute_trajectories([_input()]))
+
+
+def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(agent, tmp_path):
+    import json
+
+    path = agent.save_checkpoint(tmp_path / "old")
+    config_file = path / "config.json"
+    config = json.loads(config_file.read_text())
+    assert config["config"]["model"].pop("ego_status_input") is False  # as written before the option existed
+    config_file.write_text(json.dumps(config))
+    fresh = DiffAdapterAgent(seed=3)
+    fresh.load_weights(path)  # the agent's own default (False) must not read as a contradiction
+    np.testing.assert_array_equal(fresh.compute_trajectories([_input()]), agent.compute_trajectories([_input()]))
+    with pytest.raises(CheckpointError, match="ego_status_input"):
+        DiffAdapterAgent(seed=3, model={"ego_status_input": True}).load_weights(path)
