@@ -54,6 +54,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bc-weight", type=float, default=0.1)
     p.add_argument("--ref-weight", type=float, default=0.05)
     p.add_argument("--reward-weights", default="5,5,2")
+    p.add_argument("--chain-method", default="ddim", choices=("ddim", "x0_projection"),
+                   help="mean of the rollout transitions (diffadapter-rft --chain-method)")
+    p.add_argument("--eta", type=float, default=1.0, help="DDIM posterior-std scale of the rollouts")
+    p.add_argument("--min-std", type=float, default=0.04, help="exploration-noise floor of the rollouts")
     p.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     p.add_argument("--jobs", type=int, default=1, help="RFT seeds trained in parallel processes (default 1)")
     p.add_argument("--overfit-scenes", type=int, default=0,
@@ -86,6 +90,13 @@ def ensure_sft(args, data_root: Path, exp_root: Path, out: Path) -> Path:
     return result.out_dir
 
 
+def rollout_sampler(args):
+    """The stochastic sampler RFT trains on, from the experiment's arguments."""
+    from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig
+
+    return StochasticSamplerConfig(method=args.chain_method, eta=args.eta, min_std=args.min_std)
+
+
 def evaluate(checkpoint: Path, seed: int, data_root: Path, exp_root: Path, out: Path) -> dict:
     from navsim_bridge.evaluate import EvalConfig
     from navsim_bridge.evaluate import evaluate as pdms_eval
@@ -96,10 +107,10 @@ def evaluate(checkpoint: Path, seed: int, data_root: Path, exp_root: Path, out: 
     return {k: float(result.summary[k]) for k in ("NC", "DAC", "TTC", "C", "EP", "PDMS")}
 
 
-def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, split: str = "navtest", samples: int = 8,
-                   seed: int = 0) -> dict:
+def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, chains, split: str = "navtest",
+                   samples: int = 8, seed: int = 0) -> dict:
     """Mean PDMS on ``split`` of the deterministic sampler (one draw per scene) and of the *training* sampler
-    (``samples`` stochastic chains per scene, eta 1, floor 0.04 -- the quantity RFT maximises).
+    ``chains`` (a ``StochasticSamplerConfig``; ``samples`` chains per scene -- the quantity RFT maximises).
 
     The initial noise and the chain noise of scene i come from a generator seeded with ``(seed, i)``, so two
     checkpoints are compared on identical draws (paired). On ``navtrain`` this measures how well RFT optimised
@@ -108,7 +119,7 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, split: str
     from navsim_bridge.paths import resolve_paths
 
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig, sample, sample_chain
+    from diffadapter_agent.diffusion.samplers import sample, sample_chain
     from diffadapter_agent.rft.model_policy import ModelPolicy
     from diffadapter_agent.rft.policy import eps_fn
     from diffadapter_agent.rft.rewards import PDMSReward
@@ -127,7 +138,7 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, split: str
             x_t = torch.randn((samples + 1, *policy.trajectory_shape), generator=gen)  # row 0: deterministic
             det = sample(eps_fn(policy.predict_eps, cache), agent.schedule, x_t[:1]).trajectory
             chain = sample_chain(eps_fn(policy.predict_eps, cache), agent.schedule, x_t[1:],
-                                 StochasticSamplerConfig(), generator=gen)
+                                 chains, generator=gen)
             deterministic.append(agent.normalizer.unnormalize(det.double(), clip=True).numpy())
             stochastic.append(agent.normalizer.unnormalize(chain.trajectory.double(), clip=True).numpy())
     reward = PDMSReward(scenes)
@@ -136,9 +147,9 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, split: str
             "stochastic": {k: float(v) for k, v in reward(tokens, np.stack(stochastic)).means().items()}}
 
 
-def sampler_table(checkpoint: Path, data_root: Path, exp_root: Path) -> dict:
+def sampler_table(checkpoint: Path, data_root: Path, exp_root: Path, chains) -> dict:
     """:func:`sampler_scores` on the training split and on navtest."""
-    return {split: sampler_scores(checkpoint, data_root, exp_root, split) for split in ("navtrain", "navtest")}
+    return {split: sampler_scores(checkpoint, data_root, exp_root, chains, split) for split in ("navtrain", "navtest")}
 
 
 def run_rft(args, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path) -> tuple[Path, dict]:
@@ -155,6 +166,7 @@ def run_rft(args, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Pa
                     exp_root=str(exp_root), progress=False,
                     rft=RFTConfig(epochs=args.epochs, scenes_per_step=args.scenes_per_step, lr=args.lr,
                                   min_lr=args.min_lr, seed=seed, condition_cache_scenes=100_000,
+                                  sampler=rollout_sampler(args),
                                   grpo=GRPOConfig(group_size=args.group_size),
                                   anchors=AnchorConfig(bc_weight=args.bc_weight, ref_weight=args.ref_weight)),
                     reward=RewardConfig(progress_weight=ep, ttc_weight=ttc, comfort_weight=c))
@@ -174,7 +186,9 @@ def finished_run(args, seed: int, run_dir: Path) -> tuple[Path, dict] | None:
         return None
     rft = json.loads(config_file.read_text())["rft"]
     same = (rft["epochs"] == args.epochs and rft["lr"] == args.lr and rft["min_lr"] == args.min_lr
-            and rft["seed"] == seed and rft["scenes_per_step"] == args.scenes_per_step)
+            and rft["seed"] == seed and rft["scenes_per_step"] == args.scenes_per_step
+            and rft["sampler"].get("method", "ddim") == args.chain_method and rft["sampler"]["eta"] == args.eta
+            and rft["sampler"]["min_std"] == args.min_std)
     summary = json.loads(summary_file.read_text())
     name = latest.read_text().strip()
     if not same or summary.get("steps") != int(name.rsplit("_", 1)[-1]):
@@ -194,7 +208,8 @@ def _seed_job(job: tuple) -> tuple[int, dict]:
     evals = [evaluate(ckpt, s, data_root, exp_root, out / "eval" / f"rft{seed}-seed{s}") for s in args.eval_seeds]
     return seed, {"checkpoint": str(ckpt), "train_summary": summary, "evals": evals,
                   "pdms_per_eval_seed": [e["PDMS"] for e in evals],
-                  "samplers": sampler_table(ckpt, data_root, exp_root), "seconds": time.time() - t0}
+                  "samplers": sampler_table(ckpt, data_root, exp_root, rollout_sampler(args)),
+                  "seconds": time.time() - t0}
 
 
 def overfit(args, sft: Path, data_root: Path, exp_root: Path, out: Path) -> dict:
@@ -223,7 +238,8 @@ def overfit(args, sft: Path, data_root: Path, exp_root: Path, out: Path) -> dict
     tokens = tokens[first:first + n]
     ep, ttc, c = parse_weights(args.reward_weights)
     cfg = RFTConfig(epochs=args.overfit_steps, scenes_per_step=n, lr=args.lr, min_lr=args.lr, seed=args.seeds[0],
-                    plot=False, condition_cache_scenes=n, grpo=GRPOConfig(group_size=args.group_size),
+                    plot=False, sampler=rollout_sampler(args), condition_cache_scenes=n,
+                    grpo=GRPOConfig(group_size=args.group_size),
                     anchors=AnchorConfig(bc_weight=args.bc_weight, ref_weight=args.ref_weight))
     normalizer = agent.normalizer
     trainer = RFTTrainer(ModelPolicy(agent.model), agent.schedule,
@@ -299,7 +315,7 @@ def main(argv=None) -> int:
     sft_evals = [evaluate(sft, s, data_root, exp_root, out / "eval" / f"sft-seed{s}") for s in args.eval_seeds]
     results["sft"] = {"checkpoint": str(sft), "evals": sft_evals,
                       "pdms_per_eval_seed": [e["PDMS"] for e in sft_evals],
-                      "samplers": sampler_table(sft, data_root, exp_root)}
+                      "samplers": sampler_table(sft, data_root, exp_root, rollout_sampler(args))}
     print(f"[rft-experiment] SFT navtest PDMS {[round(e['PDMS'], 4) for e in sft_evals]}", flush=True)
     jobs = [(args, seed, sft, data_root, exp_root, out) for seed in args.seeds]
     if args.jobs > 1:

@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--ref-form", choices=("eps_mse", "k3"), default="eps_mse",
                    help="regulariser form: eps_mse = MSE of current vs SFT epsilon on the policy's chain "
                         "states; k3 = Schulman's KL estimate from transition log-probs (default: eps_mse)")
+    g.add_argument("--chain-method", choices=("ddim", "x0_projection"), default="ddim",
+                   help="mean of each chain transition: ddim (ReCogDrive's eta-DDIM step) or x0_projection (the "
+                        "paper's deterministic update x' = sqrt(a') x0_hat, plus the noise); see docs/diffgrpo.md "
+                        "(default: ddim)")
+    g.add_argument("--eta", type=float, default=1.0, help="scale of the DDIM posterior std of each transition; "
+                   "0 leaves only the --min-std floor (default: 1)")
     g.add_argument("--min-std", type=float, default=0.04, help="exploration-noise floor of the sampling "
                    "transitions, normalised units (default: 0.04)")
     g.add_argument("--logprob-std-floor", type=float, default=0.1, help="std floor of the log-density used "
@@ -113,7 +119,7 @@ def config_from_args(args: argparse.Namespace):
                         clip_eps=args.clip_eps),
         anchors=AnchorConfig(bc_weight=args.bc_weight, ref_weight=args.ref_weight, ref_form=args.ref_form),
         logprob=LogProbConfig(std_floor=args.logprob_std_floor),
-        sampler=replace(StochasticSamplerConfig(), min_std=args.min_std))
+        sampler=replace(StochasticSamplerConfig(), min_std=args.min_std, eta=args.eta, method=args.chain_method))
     for name in ("max_scenes", "eval_scenes", "cache_workers"):
         value = getattr(args, name)
         if value is not None and value < 1:

@@ -110,6 +110,34 @@ def test_stochastic_eta0_large_floor_free_equals_ddim_mean():
     torch.testing.assert_close(chain.trajectory, ddim, atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("eta", [0.0, 1.0])
+def test_x0_projection_chains_are_the_deterministic_sampler_plus_noise(eta):
+    # method="x0_projection": mu_k = sqrt(a') x0_hat(x_k), the paper's update; zero draws give the paper's sampler.
+    net = LinearEps()
+    x_T = torch.randn(3, 8, 3, dtype=torch.float64)
+    cfg = StochasticSamplerConfig(method="x0_projection", eta=eta, final_clip=None)
+    zeros = torch.zeros(5, 3, 8, 3, dtype=torch.float64)
+    with torch.no_grad():
+        paper = sample(net, SCHED, x_T, SamplerConfig(), return_intermediates=True)
+    chain = sample_chain(net, SCHED, x_T, cfg, noise=zeros)
+    torch.testing.assert_close(chain.states, paper.states, rtol=0, atol=1e-12)
+    torch.testing.assert_close(chain.trajectory, paper.trajectory, rtol=0, atol=1e-12)
+    # With noise: each mean is the projection of its own state, and the log-prob recomputes exactly.
+    noisy = sample_chain(net, SCHED, x_T, cfg, torch.Generator().manual_seed(4))
+    ts = list(noisy.timesteps) + [-1]
+    for k in range(5):
+        a, an = SCHED.alpha_bar(ts[k]), SCHED.alpha_bar(ts[k + 1])
+        x = noisy.states[:, k]
+        with torch.no_grad():
+            eps = net(x, torch.full((3,), ts[k]))
+        mu = math.sqrt(an) * ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-1, 1)
+        np.testing.assert_allclose(noisy.means[:, k].numpy(), mu.numpy(), rtol=1e-10, atol=1e-12)
+    lp = chain_log_prob(net, SCHED, noisy.states, cfg, batch_steps=True)
+    torch.testing.assert_close(lp, noisy.log_probs, rtol=1e-12, atol=1e-10)
+    ddim = sample_chain(net, SCHED, x_T, StochasticSamplerConfig(eta=eta, final_clip=None), noise=zeros)
+    assert float((ddim.trajectory - paper.trajectory).abs().max()) > 1e-3  # the two chain kinds differ
+
+
 def test_step_stds_match_the_recogdrive_table():
     stds = step_stds(SCHED, StochasticSamplerConfig())
     np.testing.assert_allclose(stds.numpy(), [0.738, 0.514, 0.295, 0.04, 0.04], atol=2e-3)
@@ -214,5 +242,7 @@ def test_bad_inputs_raise():
         SamplerConfig(method="euler")
     with pytest.raises(ValueError, match="min_std"):
         StochasticSamplerConfig(min_std=0.0)
+    with pytest.raises(ValueError, match="chain method"):
+        StochasticSamplerConfig(method="euler")
     with pytest.raises(ValueError, match="states must have shape"):
         chain_log_prob(lambda x, s: x, SCHED, torch.zeros(1, 3, 8, 3))

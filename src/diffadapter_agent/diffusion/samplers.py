@@ -15,10 +15,15 @@ Three samplers share one step structure. At level ``t`` with ``a = alpha_bar[t]`
   noise term after the first step; the last step returns ``x0_hat``.
 * **DDIM, eta = 0**: ``eps' = (x_t - sqrt(a) x0_hat) / sqrt(1 - a)`` (the noise consistent with the clipped
   estimate), ``x_t' = sqrt(a') x0_hat + sqrt(1 - a') eps'``.
-* **Stochastic (eta > 0, DDPM/DDIM-style)**: ``sigma = eta sqrt((1 - a') / (1 - a) (1 - a / a'))``,
-  ``mu = sqrt(a') x0_hat + sqrt(max(1 - a' - sigma^2, 0)) eps'``, ``x_t' = mu + std z`` with
-  ``std = max(sigma, min_std)``. With eta = 1 and stride 1 this is the DDPM ancestral step. The floor keeps
-  exploration noise on the last steps, where sigma is ~0 (DiffGRPO needs it; ReCogDrive uses 0.04).
+* **Stochastic (DiffGRPO chains)**: ``x_t' = mu + std z`` with ``sigma = eta sqrt((1 - a') / (1 - a) (1 - a / a'))``
+  and ``std = max(sigma, min_std)``. The floor keeps exploration noise on the last steps, where sigma is ~0
+  (DiffGRPO needs it; ReCogDrive uses 0.04). The mean is one of two:
+
+  - ``method="ddim"`` (ReCogDrive's chains): ``mu = sqrt(a') x0_hat + sqrt(max(1 - a' - sigma^2, 0)) eps'``;
+    with eta = 1 and stride 1 this is the DDPM ancestral step.
+  - ``method="x0_projection"``: ``mu = sqrt(a') x0_hat``, the paper's deterministic update, so the
+    deterministic sampler is exactly the chain with every draw set to zero. A policy gradient on these chains
+    improves the sampler that is evaluated (docs/diffgrpo.md).
 
 The stochastic sampler returns the whole chain (x_T .. x_0), the per-step means and stds and the per-step Gaussian
 log-probabilities; :func:`chain_log_prob` recomputes those log-probabilities for a stored chain under the current
@@ -83,6 +88,8 @@ class StochasticSamplerConfig:
     """Stochastic chains (DiffGRPO rollouts).
 
     Attributes:
+        method: transition mean: "ddim" (ReCogDrive) or "x0_projection" (the paper's deterministic update plus
+            noise; see the module docstring).
         num_steps: K transitions (ReCogDrive and the paper's sampler: 5).
         spacing: level spacing, the same choices as deterministic sampling (default: the same schedule).
         eta: 1 gives DDPM-like posterior variance; 0 gives DDIM (then only the floor adds noise).
@@ -100,8 +107,11 @@ class StochasticSamplerConfig:
     clip_x0: float | None = 1.0
     noise_clip: float | None = None
     final_clip: float | None = 1.0
+    method: str = "ddim"
 
     def __post_init__(self) -> None:
+        if self.method not in DETERMINISTIC_METHODS:
+            raise ValueError(f"chain method must be one of {DETERMINISTIC_METHODS}, got {self.method!r}")
         if self.num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
         if self.spacing not in TIMESTEP_SPACINGS:
@@ -193,6 +203,15 @@ def transition_mean(
     eps_consistent = (x - math.sqrt(alpha_bar) * x0) / math.sqrt(1.0 - alpha_bar)
     direction = math.sqrt(max(1.0 - alpha_bar_next - sigma**2, 0.0))
     return math.sqrt(alpha_bar_next) * x0 + direction * eps_consistent, x0
+
+
+def chain_mean(
+    config: StochasticSamplerConfig, x: Tensor, eps: Tensor, alpha_bar: float, alpha_bar_next: float, sigma: float
+) -> Tensor:
+    """Mean (B, H, d) of a stochastic chain's transition from ``x`` at level ``a`` to ``a'``, per ``config.method``."""
+    if config.method == "x0_projection":
+        return math.sqrt(alpha_bar_next) * project_x0(x, eps, alpha_bar, config.clip_x0)
+    return transition_mean(x, eps, alpha_bar, alpha_bar_next, sigma, config.clip_x0)[0]
 
 
 def _levels(schedule: NoiseSchedule, timesteps: tuple[int, ...]) -> list[tuple[int, float, float]]:
@@ -290,7 +309,7 @@ def sample_chain(
     states, means, log_probs = [x], [], []
     for k, (t, a, a_next) in enumerate(_levels(schedule, timesteps)):
         sigma = transition_sigma(a, a_next, config.eta)
-        mean, _ = transition_mean(x, _predict(eps_fn, x, t), a, a_next, sigma, config.clip_x0)
+        mean = chain_mean(config, x, _predict(eps_fn, x, t), a, a_next, sigma)
         if noise is None:
             z = _draw_noise(config, x, generator)
         else:
@@ -375,7 +394,7 @@ def chain_log_prob(
         x = states[:, k]
         eps = eps_steps[k] if batch_steps else _predict(eps_fn, x, t)
         sigma = transition_sigma(a, a_next, config.eta)
-        mean, _ = transition_mean(x, eps, a, a_next, sigma, config.clip_x0)
+        mean = chain_mean(config, x, eps, a, a_next, sigma)
         lp = gaussian_log_density(states[:, k + 1], mean, float(stds[k])).flatten(1)  # (B, H*d)
         if clamp is not None:
             lp = lp.clamp(clamp[0], clamp[1])
