@@ -31,6 +31,10 @@ import numpy as np
 import torch
 
 from .checkpoint import LATEST_FILE, load_training_state, resolve_checkpoint, write_latest
+from .distributed import (DistInfo, average_gradients, broadcast_parameters, init_distributed, resolve_device,
+                          shutdown)
+from .distributed import agree as _agree
+from .distributed import barrier as _barrier
 from .features import (INDEX_KEY, CacheEntry, FeatureCache, FeatureDataset, build_feature_cache,
                        split_features_targets)
 from .optim import OptimConfig, build_optimizer, build_scheduler, lr_at
@@ -87,94 +91,6 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.global_batch % self.batch_size:
             raise ValueError(f"global_batch ({self.global_batch}) must be a multiple of batch_size ({self.batch_size})")
-
-
-# ------------------------------------------------------------------------------------------------ distributed
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    owns_group: bool = False  # this module created the process group (and destroys it at the end)
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed() -> DistInfo:
-    """Join the process group when launched by torchrun (env RANK/WORLD_SIZE); a no-op for one process."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    import torch.distributed as dist
-
-    owns = not dist.is_initialized()
-    if owns:
-        from datetime import timedelta
-
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        if backend == "nccl":
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        # long timeout: ranks wait for each other while the feature cache of a large split is built
-        dist.init_process_group(backend=backend, timeout=timedelta(hours=3))
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")), owns)
-
-
-def _barrier(info: DistInfo) -> None:
-    if info.world_size > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
-def _agree(flag: bool, info: DistInfo) -> bool:
-    """True on every rank when it is true on any (so that all ranks stop at the same step)."""
-    if info.world_size <= 1:
-        return flag
-    import torch.distributed as dist
-
-    value = torch.tensor([1.0 if flag else 0.0])
-    dist.all_reduce(value, op=dist.ReduceOp.MAX)
-    return bool(value.item() > 0)
-
-
-def average_gradients(params: Sequence[torch.nn.Parameter], info: DistInfo) -> None:
-    """All-reduce (mean) the gradients of `params` across ranks in one flat buffer."""
-    if info.world_size <= 1:
-        return
-    import torch.distributed as dist
-
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= info.world_size
-    offset = 0
-    for p, g in zip(params, grads):
-        n = g.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
-        offset += n
-
-
-def broadcast_parameters(params: Sequence[torch.nn.Parameter], info: DistInfo) -> None:
-    """Make every rank start from rank 0's trainable weights."""
-    if info.world_size <= 1:
-        return
-    import torch.distributed as dist
-
-    with torch.no_grad():
-        for p in params:
-            dist.broadcast(p.data, src=0)
-
-
-def resolve_device(name: str, info: DistInfo) -> torch.device:
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device(f"cuda:{info.local_rank}")
-    return torch.device("cpu")
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -508,10 +424,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         epoch += 1
     bar.close()
     curve = plot_history(metrics.history, out / "loss_curve.png") if info.is_main else None
-    if info.owns_group:
-        import torch.distributed as dist
-
-        dist.destroy_process_group()
+    shutdown(info)
     if last_ckpt is None and info.is_main and (ckpt_dir / LATEST_FILE).exists():
         last_ckpt = resolve_checkpoint(ckpt_dir)
     return TrainResult(out, last_ckpt, step, metrics.history, curve, time.monotonic() - started)
