@@ -287,17 +287,10 @@ class PDMClosedAgent(AbstractAgent):
 def ego_status_training_data(split_name: str, data_root: Optional[str] = None,
                              max_scenes: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(ego_status (N, 8), trajectory (N, 8, 3)) of every scene of a split, read from the logs (no images)."""
-    from dataclasses import replace
-
     from navsim_bridge.paths import resolve_paths
-    from navsim_bridge.scenes import SceneLoader, load_split
+    from navsim_bridge.scenes import SceneLoader
 
-    paths = resolve_paths(data_root)
-    split = load_split(split_name, paths.data_root, paths.devkit_root)
-    scene_filter = split.scene_filter if max_scenes is None else replace(split.scene_filter, max_scenes=max_scenes)
-    loader = SceneLoader(paths.log_dir(split.data_split), scene_filter)
-    if not len(loader):
-        raise ValueError(f"split {split.name!r} selects no scenes")
+    loader = SceneLoader.for_split_name(split_name, resolve_paths(data_root), max_scenes)
     builder = EgoStatusFeatureBuilder()
     features, targets = [], []
     for token in loader.tokens:

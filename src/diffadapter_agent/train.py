@@ -23,7 +23,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
@@ -434,15 +434,10 @@ def write_normalization(split_name: str, path: str, data_root: Optional[str] = N
                         max_scenes: Optional[int] = None) -> Path:
     """Fit the pose normalisation on the logged future poses of a split (no images needed) and save it as JSON."""
     from navsim_bridge.paths import resolve_paths
-    from navsim_bridge.scenes import SceneLoader, load_split
+    from navsim_bridge.scenes import SceneLoader
 
     from .diffusion import fit_pose_normalizer
 
-    paths = resolve_paths(data_root)
-    split = load_split(split_name, paths.data_root, paths.devkit_root)
-    scene_filter = split.scene_filter if max_scenes is None else replace(split.scene_filter, max_scenes=max_scenes)
-    loader = SceneLoader(paths.log_dir(split.data_split), scene_filter)
-    if not len(loader):
-        raise ValueError(f"split {split.name!r} selects no scenes")
+    loader = SceneLoader.for_split_name(split_name, resolve_paths(data_root), max_scenes)
     poses = np.stack([loader.get_scene(t).get_future_trajectory(8) for t in loader.tokens])
     return fit_pose_normalizer(poses).save(path)

@@ -194,6 +194,24 @@ class SceneLoader:
         """
         return cls(paths.log_dir(split.data_split), split.scene_filter, paths.sensor_dir(split.data_split))
 
+    @classmethod
+    def for_split_name(cls, name: str, paths: Any, max_scenes: int | None = None,
+                       sensors: bool = False) -> "SceneLoader":
+        """Loader of the split called ``name`` (see :func:`load_split`), optionally capped at ``max_scenes``.
+
+        ``sensors=False`` reads the logs only (no camera folder). Raises :class:`SplitError` when the split selects
+        no scenes.
+        """
+        from dataclasses import replace
+
+        split = load_split(name, paths.data_root, paths.devkit_root)
+        scene_filter = split.scene_filter if max_scenes is None else replace(split.scene_filter, max_scenes=max_scenes)
+        loader = cls(paths.log_dir(split.data_split), scene_filter,
+                     paths.sensor_dir(split.data_split) if sensors else None)
+        if not len(loader):
+            raise SplitError(f"split {split.name!r} selects no scenes")
+        return loader
+
     def _full(self) -> bool:
         cap = self.scene_filter.max_scenes
         return cap is not None and len(self._scenes) >= cap

@@ -28,6 +28,19 @@ def test_splits_and_scenes_read_back(synth_world):
         assert sorted(loader.get_tokens_list_per_log()) == sorted(split.scene_filter.log_names)
 
 
+def test_loader_by_split_name_caps_and_refuses_empty_splits(synth_world, tmp_path):
+    from navsim_bridge.scenes import SplitError
+
+    paths = resolve_paths(synth_world)
+    full = SceneLoader.for_split(load_split("navtrain", synth_world), paths)
+    capped = SceneLoader.for_split_name("navtrain", paths, max_scenes=3)
+    assert capped.tokens == full.tokens[:3]
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("name: empty\ndata_split: test\nlog_names: [no_such_log]\n")
+    with pytest.raises(SplitError, match="'empty' selects no scenes"):
+        SceneLoader.for_split_name(str(empty), paths)
+
+
 def test_agent_input_of_a_synthetic_scene(synth_world):
     paths = resolve_paths(synth_world)
     split = load_split("navtest", synth_world)
