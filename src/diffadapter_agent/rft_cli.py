@@ -19,6 +19,10 @@ examples:
   # ReCogDrive's shaped reward (EP weight 10) and a stronger behaviour-cloning anchor
   diffadapter-rft --sft-checkpoint runs/sft --split navtrain --reward-weights 10,5,2 --bc-weight 1.0
 
+  # the paper's 8 GPUs: 8 scenes per step on each rank = global batch 64 (rank 0 writes --out)
+  torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.rft_cli --sft-checkpoint runs/sft \
+      --split navtrain --scenes-per-step 8 --out runs/rft
+
 Outputs: <out>/checkpoints/step_*/ (agent checkpoints; pdms-eval --checkpoint loads them), rft_log.jsonl,
 rft_curves.png, summary.json (mean time per step split into sampling / scoring / backward).
 A second run with the same --out resumes from <out>/checkpoints/LATEST (use --no-resume to refuse that).
@@ -53,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = p.add_argument_group("optimisation (defaults: the paper)")
     t.add_argument("--epochs", type=int, default=10, help="passes over the training scenes (default: 10)")
     t.add_argument("--max-steps", type=int, help="stop after N optimizer steps (the LR cosine spans them)")
-    t.add_argument("--scenes-per-step", type=int, default=8, help="scenes per optimizer step (default: 8)")
+    t.add_argument("--scenes-per-step", type=int, default=8, help="scenes per optimizer step and rank; under "
+                   "torchrun the global batch is this times the number of ranks (default: 8)")
     t.add_argument("--lr", type=float, default=1e-5, help="peak AdamW learning rate (default: 1e-5)")
     t.add_argument("--min-lr", type=float, default=1e-6, help="end of the cosine decay (default: 1e-6)")
     t.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default: 1e-4)")
@@ -156,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"diffadapter-rft: error: {message}", file=sys.stderr)
         return 2
+    if result.rank != 0:  # under torchrun rank 0 reports for everyone
+        return 0
     times = result.summary.get("time_per_step_s", {})
     print(f"diffadapter-rft: {result.summary.get('steps', 0)} steps in {result.out_dir}; "
           f"checkpoint {result.checkpoint}")

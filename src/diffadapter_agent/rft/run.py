@@ -11,6 +11,11 @@ Outputs in ``out``::
 
 The frozen SFT reference is taken from the weights loaded from ``sft_checkpoint`` before resuming, so a resumed
 run regularises towards the same reference as the uninterrupted one.
+
+Under ``torchrun`` every rank runs this function: each rank loads the SFT checkpoint on ``cuda:LOCAL_RANK``
+(gloo on CPU when there is no GPU), the ranks build disjoint shares of the missing feature cache, rank 0 builds
+the missing scoring caches (one file per log, so they are not split), and everyone waits at a barrier before
+listing them. Only rank 0 writes into ``out``; ``out`` must be on a filesystem every rank sees (resume).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from ..distributed import DistInfo, barrier, init_distributed, resolve_device, shutdown
 from .model_policy import ModelPolicy
 from .policy import FrozenReference
 from .rewards import PDMSReward, RewardConfig
@@ -59,7 +65,8 @@ class RunResult:
     out_dir: Path
     checkpoint: Path | None
     steps: int
-    summary: dict
+    summary: dict  # empty on ranks other than 0
+    rank: int = 0  # the process's rank under torchrun (0 alone)
 
 
 class AgentCheckpointer:
@@ -120,15 +127,23 @@ class ScoringScenes:
         return scoring_scene_from_cache(cached, token, self.cache_dir)
 
 
-def _resolve_device(name: str) -> str:
-    if name != "auto":
-        return name
-    return "cuda" if torch.cuda.is_available() else "cpu"
+def _resolve_device(name: str, info: DistInfo = DistInfo()) -> str:
+    """``auto``: cuda(:LOCAL_RANK) when available, else cpu; a bare ``cuda`` under torchrun: cuda:LOCAL_RANK."""
+    if name == "cuda" and info.world_size > 1:
+        return f"cuda:{info.local_rank}"
+    if name == "auto" and info.world_size <= 1:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return str(resolve_device(name, info))
 
 
 def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | None, scoring_root: Path | None,
-                max_scenes: int | None, workers: int, progress: bool | None, out: Path):
-    """Feature cache entries and scoring scenes of one split; tokens without either are dropped (reported)."""
+                max_scenes: int | None, workers: int, progress: bool | None, out: Path,
+                dist: DistInfo = DistInfo()):
+    """Feature cache entries and scoring scenes of one split; tokens without either are dropped (reported).
+
+    Collective under torchrun (``dist``): the ranks share the missing features, rank 0 builds missing scoring
+    caches, and every rank returns the same tokens.
+    """
     from navsim_bridge.evaluate import build_caches, missing_caches
     from navsim_bridge.scenes import load_split
 
@@ -139,22 +154,30 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     fcache = FeatureCache(feature_root or base / "feature_cache" / split.name, agent.feature_fingerprint(),
                           agent.feature_info())
     cams, frames = agent.camera_request()
+    main = dist.is_main
+    progress = progress if main else False
+    if dist.world_size > 1:  # every rank builds its share of the missing features, then all list them
+        build_feature_cache(fcache, split, paths, agent.build_features, cams, frames, max_scenes=max_scenes,
+                            progress=progress, shard=(dist.rank, dist.world_size))
+        barrier(dist)
     entries, failures = build_feature_cache(fcache, split, paths, agent.build_features, cams, frames,
                                             max_scenes=max_scenes, progress=progress)
-    if failures:
+    if failures and main:
         print(f"feature cache: {len(failures)} scene(s) of {split.name} failed, e.g. {failures[0][0]}: "
               f"{failures[0][1]}")
     cache_dir = scoring_root or paths.default_cache_dir(split.name)
     per_log: dict[str, list[str]] = {}
     for e in entries:
         per_log.setdefault(e.log_name, []).append(e.token)
-    missing = missing_caches(cache_dir, per_log)
-    if missing:
-        build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
+    if main:  # one cache file per log: rank 0 builds them all (with `workers` processes), the others wait
+        missing = missing_caches(cache_dir, per_log)
+        if missing:
+            build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
+    barrier(dist)
     scenes = ScoringScenes(cache_dir, {e.token: e.log_name for e in entries})
     have = scenes.available()
     kept = [e for e in entries if e.token in have]
-    if len(kept) < len(entries):
+    if len(kept) < len(entries) and main:
         print(f"scoring cache: {len(entries) - len(kept)} scene(s) of {split.name} have no scoring cache "
               f"and are left out")
     if not kept:
@@ -169,28 +192,38 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
 
 
 def run_rft(cfg: RunConfig) -> RunResult:
-    """Run DiffGRPO as configured (resuming when ``cfg.resume`` and ``out`` holds a checkpoint)."""
+    """Run DiffGRPO as configured (resuming when ``cfg.resume`` and ``out`` holds a checkpoint); torchrun-aware."""
+    info = init_distributed()
+    try:
+        return _run(cfg, info)
+    finally:
+        shutdown(info)
+
+
+def _run(cfg: RunConfig, info: DistInfo) -> RunResult:
     from navsim_bridge.paths import resolve_paths
 
     from ..agent import DiffAdapterAgent
 
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "rft_config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str) + "\n")
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "rft_config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str) + "\n")
     torch.manual_seed(cfg.rft.seed)
-    agent = DiffAdapterAgent(checkpoint_path=cfg.sft_checkpoint, device=_resolve_device(cfg.device))
+    agent = DiffAdapterAgent(checkpoint_path=cfg.sft_checkpoint, device=_resolve_device(cfg.device, info))
     agent.initialize()  # SFT weights + normalisation; the reference is taken from these weights below
     paths = resolve_paths(cfg.data_root, cfg.maps_root, cfg.exp_root)
     tokens, features, scenes = split_data(
         agent, cfg.split, paths, Path(cfg.feature_cache) if cfg.feature_cache else None,
-        Path(cfg.scoring_cache) if cfg.scoring_cache else None, cfg.max_scenes, cfg.cache_workers, cfg.progress, out)
+        Path(cfg.scoring_cache) if cfg.scoring_cache else None, cfg.max_scenes, cfg.cache_workers, cfg.progress, out,
+        info)
     eval_tokens: Sequence[str] = ()
     eval_reward = None
     if cfg.eval_split:
         eval_tokens, eval_features, eval_scenes = split_data(
             agent, cfg.eval_split, paths, None,
             Path(cfg.eval_scoring_cache) if cfg.eval_scoring_cache else None, cfg.eval_scenes, cfg.cache_workers,
-            cfg.progress, out)
+            cfg.progress, out, info)
         eval_reward = PDMSReward(eval_scenes, RewardConfig())
         features = _chain_features(features, eval_features, set(tokens))
 
@@ -205,16 +238,19 @@ def run_rft(cfg: RunConfig) -> RunResult:
                                              "stage": "rft"})
     trainer = RFTTrainer(policy, agent.schedule, PDMSReward(scenes, cfg.reward), features, denormalize, tokens,
                          out, checkpointer, cfg.rft, reference=reference, eval_tokens=eval_tokens,
-                         eval_reward=eval_reward, progress=bool(cfg.progress) if cfg.progress is not None else False)
-    if cfg.resume and trainer.resume():
+                         eval_reward=eval_reward, progress=bool(cfg.progress) if cfg.progress is not None else False,
+                         dist=info)
+    if cfg.resume and trainer.resume() and info.is_main:
         print(f"resuming RFT from step {trainer.step}/{trainer.total_steps}")
-    records = trainer.fit()
-    trainer.plot()
-    summary = _summary(trainer)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    records = trainer.fit()  # ends with a barrier: rank 0's last checkpoint is written
+    summary: dict = {}
+    if info.is_main:
+        trainer.plot()
+        summary = _summary(trainer)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     latest = out / "checkpoints" / "LATEST"
     checkpoint = out / "checkpoints" / latest.read_text().strip() if latest.exists() else None
-    return RunResult(out_dir=out, checkpoint=checkpoint, steps=len(records), summary=summary)
+    return RunResult(out_dir=out, checkpoint=checkpoint, steps=len(records), summary=summary, rank=info.rank)
 
 
 def _chain_features(train_features, eval_features, train_tokens: set[str]):
