@@ -26,8 +26,8 @@ informative groups under ``zero_variance="exclude"``) are all-reduced *before* t
 by the global counts, and one flat all-reduce sums the gradients (``distributed.sum_gradients``): the result is
 the gradient of the global minibatch mean, identical on every rank, so clipping and AdamW keep the weights equal.
 Step records are reduced to describe the global batch (means over all scenes/chains, loss terms summed, times:
-the slowest rank). Evaluation is sharded over ranks and gathered. Only rank 0 writes (log, curves, checkpoints);
-every rank resumes from the same checkpoint, which must therefore be on a filesystem all ranks see.
+those of the slowest rank). Evaluation is sharded over ranks and gathered. Only rank 0 writes (log, curves,
+checkpoints); every rank resumes from the same checkpoint, which must therefore be on a filesystem all ranks see.
 """
 
 from __future__ import annotations
@@ -341,7 +341,8 @@ class RFTTrainer:
         local = {
             "chains": float(rewards.numel()), "scenes": float(len(rollouts)),
             "reward": float(rewards.sum()), "reward_std": float(rewards.std(dim=1, unbiased=True).sum()),
-            "informative": float(advantages.informative.sum()), "abs_advantage": float(advantages.advantages.abs().sum()),
+            "informative": float(advantages.informative.sum()),
+            "abs_advantage": float(advantages.advantages.abs().sum()),
             "clamp": float(sum(clamp_hit_fraction(r.chains.states, r.chains.means, r.chains.stds, cfg.logprob)
                                for r in rollouts)),
             **{name: float(np.sum(getattr(scores, name))) if scores is not None else 0.0 for name in SUBSCORES},
@@ -364,12 +365,15 @@ class RFTTrainer:
 
     def _reduce_step_stats(self, sums: Mapping[str, float], times: Mapping[str, float]
                            ) -> tuple[dict[str, float], dict[str, float]]:
-        """(sums over ranks of ``sums``, maxima over ranks of ``times``) -- one all-gather for both."""
+        """(sums over ranks of ``sums``, the ``times`` of the slowest rank) -- one all-gather for both.
+
+        ``times`` must hold ``"total"``; the slowest rank is the one with the largest total, and all its times
+        are reported together so that the split still adds up.
+        """
         keys, tkeys = sorted(sums), sorted(times)
         rows = gather_rows([sums[k] for k in keys] + [times[k] for k in tkeys], self.dist)  # (world, n)
-        total = rows[:, :len(keys)].sum(axis=0)
-        slowest = rows[:, len(keys):].max(axis=0)
-        return dict(zip(keys, total.tolist())), dict(zip(tkeys, slowest.tolist()))
+        slowest = rows[int(rows[:, len(keys) + tkeys.index("total")].argmax()), len(keys):]
+        return dict(zip(keys, rows[:, :len(keys)].sum(axis=0).tolist())), dict(zip(tkeys, slowest.tolist()))
 
     # ------------------------------------------------------------------------------------------ evaluation
     @torch.no_grad()
