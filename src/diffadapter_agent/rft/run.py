@@ -268,7 +268,9 @@ def _summary(trainer: RFTTrainer) -> dict:
     total = mean("time_total")
     return {
         "steps": steps[-1].step,
-        "scenes_per_step": trainer.config.scenes_per_step,
+        "scenes_per_step": trainer.config.scenes_per_step,  # per rank
+        "ranks": trainer.dist.world_size,
+        "global_scenes_per_step": trainer.global_scenes_per_step,
         "group_size": trainer.config.grpo.group_size,
         "reward_first_epoch": float(np.mean([r.reward_mean for r in steps if r.epoch == steps[0].epoch])),
         "reward_last_epoch": float(np.mean([r.reward_mean for r in steps if r.epoch == steps[-1].epoch])),
