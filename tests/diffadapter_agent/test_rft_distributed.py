@@ -12,6 +12,9 @@ and must reach the same weights, step records and evaluations. Toy policy and re
 Layout of WORKDIR: ``rank0/`` and ``rank1/`` are the two ranks' run directories, deliberately separate so that
 "only rank 0 writes" can be checked; before the resume launch the test copies rank 0's checkpoints into
 ``rank1/`` (what a shared filesystem shows every rank). ``records/`` holds what the workers report.
+
+A second, slower test runs ``diffadapter-rft`` itself the same way on the tiny rendered world (the run
+module's collective cache building, rank-0 reporting and files, gathered evaluation).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import pytest
 import torch
 
 HERE = Path(__file__).resolve().parent
@@ -91,8 +95,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(workdir: Path, phase: str) -> None:
-    """Start WORLD worker processes as torchrun would and wait for all of them (killed after TIMEOUT_S)."""
+def _launch(workdir: Path, phase: str, command: list[str] | None = None) -> list[str]:
+    """Start WORLD processes as torchrun would, wait for all of them (killed after TIMEOUT_S); their outputs.
+
+    ``command`` defaults to this file as the worker of ``phase``.
+    """
+    command = command or [sys.executable, __file__, str(workdir), phase]
     port = _free_port()
     procs = []
     for rank in range(WORLD):
@@ -100,8 +108,7 @@ def _launch(workdir: Path, phase: str) -> None:
                "LOCAL_WORLD_SIZE": str(WORLD), "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
                "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
         log = open(workdir / f"{phase}_rank{rank}.log", "w")
-        procs.append((subprocess.Popen([sys.executable, __file__, str(workdir), phase], env=env, stdout=log,
-                                       stderr=subprocess.STDOUT), log))
+        procs.append((subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT), log))
     deadline = time.monotonic() + TIMEOUT_S
     try:
         for proc, _ in procs:
@@ -114,9 +121,10 @@ def _launch(workdir: Path, phase: str) -> None:
                 proc.kill()
                 proc.wait()
             log.close()
-    for rank, (proc, _) in enumerate(procs):
-        output = (workdir / f"{phase}_rank{rank}.log").read_text()
+    outputs = [(workdir / f"{phase}_rank{rank}.log").read_text() for rank in range(WORLD)]
+    for rank, ((proc, _), output) in enumerate(zip(procs, outputs)):
         assert proc.returncode == 0, f"{phase} rank {rank} exited with {proc.returncode}:\n{output[-3000:]}"
+    return outputs
 
 
 def _files(folder: Path) -> dict[str, int]:
@@ -188,6 +196,36 @@ def test_two_gloo_ranks_equal_one_process_over_the_union_of_their_rollouts(tmp_p
     assert {p for p in _files(tmp_path / "rank0")} == {p for p in _files(tmp_path / "single")}
     assert json.loads((tmp_path / "rank0" / "checkpoints" / "step_0000003" / "config.json").read_text())[
         "meta"]["rft"]["step"] == 3
+
+
+@pytest.mark.slow
+def test_diffadapter_rft_under_two_ranks_on_the_tiny_world(tmp_path):
+    """The CLI end to end under torchrun's environment: caches shared by the ranks, one report, rank-0 files."""
+    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+
+    from diffadapter_agent.agent import DiffAdapterAgent
+    from diffadapter_agent.diffusion import fit_pose_normalizer
+
+    write_world(tmp_path / "world", WorldConfig(n_scenes=4, seed=0, frames_per_log=15, frames=FrameOptions(160, 90)))
+    torch.manual_seed(0)
+    agent = DiffAdapterAgent()
+    targets = torch.cumsum(torch.tensor([[2.0, 0.0, 0.0]]).repeat(8, 1), dim=0)[None].repeat(16, 1, 1)
+    agent.set_normalizer(fit_pose_normalizer(targets + 0.5 * torch.randn(16, 8, 3)))
+    sft = agent.save_checkpoint(tmp_path / "sft")
+    out = tmp_path / "rft"
+    outputs = _launch(tmp_path, "cli", [
+        sys.executable, "-m", "diffadapter_agent.rft_cli", "--sft-checkpoint", str(sft), "--data-root",
+        str(tmp_path / "world"), "--exp-root", str(tmp_path / "exp"), "--out", str(out), "--scenes-per-step", "1",
+        "--group-size", "3", "--epochs", "1", "--lr", "1e-3", "--eval-split", "navtest", "--threads", "1",
+        "--no-progress"])
+    assert "diffadapter-rft: 1 steps" in outputs[0] and "diffadapter-rft:" not in outputs[1]  # rank 0 reports
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["ranks"], summary["global_scenes_per_step"]) == (2, 2)
+    steps, evals = RunLog(out).read()
+    assert [r.step for r in steps] == [1] and [e.step for e in evals] == [0, 1]
+    assert all(e.scenes == 2 for e in evals)  # this world's navtest: 2 scenes, one per rank, gathered on rank 0
+    assert (out / "rft_curves.png").exists() and (out / "checkpoints" / "LATEST").read_text().strip() == \
+        "step_0000001"
 
 
 if __name__ == "__main__":
