@@ -31,6 +31,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch import nn
 
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:  # the worker runs as a script; pytest's rootdir insertion does the same
@@ -53,6 +54,7 @@ TIMEOUT_S = 120  # [s] per launch: a hung collective fails the test instead of b
 
 def _trainer(out_dir: Path, scenes_per_step: int, dist: DistInfo) -> tuple[RFTTrainer, ToyPolicy]:
     policy = ToyPolicy()  # the same seeded "SFT" weights on every rank and in the replay
+    policy.module["unused"] = nn.Linear(2, 2)  # trainable, never in the graph: AdamW must leave it alone
     config = RFTConfig(epochs=2, scenes_per_step=scenes_per_step, max_steps=MAX_STEPS, lr=1e-3, min_lr=1e-4,
                        grpo=GRPOConfig(group_size=4))
     checkpointer = ModuleCheckpointer(policy.module, CheckpointSpec(kind="toy", config={"toy": True}))
@@ -167,6 +169,9 @@ def test_two_gloo_ranks_equal_one_process_over_the_union_of_their_rollouts(tmp_p
         assert all(torch.equal(w0[k], w1[k]) for k in w0), phase
         assert runs[(phase, 0)]["records"] == runs[(phase, 1)]["records"]  # every rank logs the global batch
     assert runs[("first", 0)]["step"] == 2 and runs[("resume", 0)]["step"] == MAX_STEPS
+    start = _trainable(_trainer(tmp_path / "unused", 1, DistInfo())[1])
+    for name in ("unused.weight", "unused.bias"):  # no gradient on any rank -> grad None -> no weight decay
+        assert torch.equal(runs[("resume", 0)]["weights"][name], start[name]), name
     # the ranks drew their own noise: the first chain of each rank's first scene starts differently
     x0 = [next(iter(runs[("first", r)]["drawn"].values()))["chains"].states[0, 0] for r in range(WORLD)]
     assert not torch.allclose(x0[0], x0[1])
