@@ -47,8 +47,8 @@ from ..checkpoint import (CheckpointError, load_checkpoint, load_trainable_weigh
 from ..diffusion.samplers import (Chain, SamplerConfig, StochasticSamplerConfig, chain_log_prob, sample,
                                   sample_chain)
 from ..diffusion.schedule import NoiseSchedule
-from ..distributed import DistInfo, all_reduce_sum, barrier, broadcast_parameters, gather_objects, gather_rows, \
-    sum_gradients
+from ..distributed import (DistInfo, all_reduce_sum, barrier, broadcast_parameters, gather_objects, gather_rows,
+                           sum_gradients)
 from ..optim import OptimConfig, lr_at
 from .grpo import GRPOConfig, group_advantages, pg_denominator_groups, policy_gradient_loss, step_weights
 from .history import SUBSCORES, EvalRecord, RunLog, StepRecord, plot_curves
