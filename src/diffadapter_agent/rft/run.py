@@ -15,7 +15,9 @@ run regularises towards the same reference as the uninterrupted one.
 Under ``torchrun`` every rank runs this function: each rank loads the SFT checkpoint on ``cuda:LOCAL_RANK``
 (gloo on CPU when there is no GPU), the ranks build disjoint shares of the missing feature cache, rank 0 builds
 the missing scoring caches (one file per log, so they are not split), and everyone waits at a barrier before
-listing them. Only rank 0 writes into ``out``; ``out`` must be on a filesystem every rank sees (resume).
+listing them. Only rank 0 writes the run's files (the other ranks only their shares of a missing feature
+cache, which defaults to ``out/feature_cache`` without ``exp_root``); ``out`` must be on a filesystem every rank
+sees (resume).
 """
 
 from __future__ import annotations
