@@ -6,22 +6,25 @@ One command runs everything (world, SFT, RFT per seed, evaluations) and writes `
     python scripts/rft_experiment.py --out runs/rft_experiment
 
 Every stage resumes: a finished RFT run or evaluation found in ``--out`` is reused, so re-running the command
-only computes what is missing. Reuse an existing world and SFT run (skips those stages)::
+only computes what is missing. Start from a finished README demo (its world, caches and trained tiny agent)::
 
-    python scripts/rft_experiment.py --out runs/rft_experiment --data-root data/synthetic --sft-checkpoint runs/sft
+    python scripts/rft_experiment.py --out runs/rft_experiment --from-demo diffadapter-demo
+
+or from any world and SFT run (``--data-root``, ``--exp-root``, ``--sft-checkpoint``). With ``--rft-log-share F``
+the script splits navtrain by log into ``navtrain_sft`` (SFT, trained here with the demo's recipe) and
+``navtrain_rft`` (a share F of the logs, RFT only), so RFT optimises scenes the SFT policy has not memorised
+(docs/diffgrpo.md, "Results").
 
 Protocol. The SFT checkpoint is evaluated on navtest with ``pdms-eval``'s own path (the agent's deterministic
-5-step x0-projection sampler) for each evaluation seed (the seed only sets the initial noise): the spread over
-evaluation seeds is the sampling noise of one fixed policy. Each RFT seed (rollout noise and scene order) starts
-from the same SFT checkpoint and is evaluated the same way with the same evaluation seeds. "Beyond seed noise"
-is read as: the mean RFT - SFT difference over the RFT seeds exceeds twice the standard deviation of that
-difference across RFT seeds, and every RFT seed improves on SFT.
+5-step x0-projection sampler) for each evaluation seed (the seed only sets the initial noise). Each RFT seed
+(rollout noise and scene order) starts from the same SFT checkpoint and is evaluated the same way. "Beyond seed
+noise" is read as: the mean RFT - SFT difference over the RFT seeds exceeds twice the standard deviation of that
+difference across RFT seeds, and every RFT seed improves on SFT. ``sampler_scores`` adds paired figures (same
+noise for every policy) of the deterministic and the training sampler on RFT's split and on navtest.
 
-Tiny-world settings differ from the paper's on purpose (documented in docs/diffgrpo.md): the tiny agent's SFT ran
-at lr 1e-3, so RFT uses lr 3e-4 -> 3e-5 (the paper's 1e-5 -> 1e-6 moves the tiny model too little in the ~100
-steps a CPU allows; 3e-4 was picked over 1e-4 and 1e-3 in a pilot scored on *navtrain* scenes, never on navtest),
-4 epochs instead of 10, frozen VLM caches kept across steps, and one torch thread per process (on a shared
-2-core machine multi-threaded torch spends most of its time waiting).
+Tiny-world settings differ from the paper's on purpose (docs/diffgrpo.md): learning rates for a tiny head
+trained at lr 2e-3, a few epochs instead of 10, frozen VLM caches kept across steps, and one torch thread per
+process (on a shared 2-core machine multi-threaded torch spends most of its time waiting).
 """
 
 from __future__ import annotations
@@ -37,13 +40,33 @@ import torch
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+    args = _parser().parse_args(argv)
+    if args.from_demo:
+        demo = Path(args.from_demo)
+        if not (demo / "runs" / "diffadapter-tiny").is_dir():
+            raise SystemExit(f"rft_experiment: {demo} holds no finished demo (no runs/diffadapter-tiny); run "
+                             f"`diffadapter-demo --out {demo}` first")
+        args.data_root = args.data_root or str(demo / "data")
+        args.exp_root = args.exp_root or str(demo)
+        args.sft_checkpoint = args.sft_checkpoint or str(demo / "runs" / "diffadapter-tiny")
+    return args
+
+
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/rft_experiment", help="experiment directory")
+    p.add_argument("--from-demo", metavar="DIR", help="reuse a finished `diffadapter-demo --out DIR`: its world "
+                   "(DIR/data), caches (DIR) and trained tiny agent (DIR/runs/diffadapter-tiny) as the SFT checkpoint")
     p.add_argument("--data-root", help="existing synthetic (or real) dataset root; default: write <out>/world")
     p.add_argument("--world-size", default="small", help="size of the world written when --data-root is absent")
     p.add_argument("--exp-root", help="home of the feature and scoring caches (default: <out>/exp)")
     p.add_argument("--sft-checkpoint", help="existing SFT run or checkpoint; default: train one in <out>/sft")
-    p.add_argument("--sft-steps", type=int, default=400, help="SFT optimizer steps when training one")
+    p.add_argument("--sft-steps", type=int, default=1500, help="SFT optimizer steps when training one (the demo's)")
+    p.add_argument("--sft-split", default="navtrain", help="split the SFT checkpoint is trained on (when trained here)")
+    p.add_argument("--rft-split", default="navtrain", help="split RFT trains on")
+    p.add_argument("--rft-log-share", type=float, default=0.0,
+                   help="> 0: hold this share of the navtrain logs out of SFT and run RFT on them only (writes "
+                        "splits navtrain_sft / navtrain_rft into the world; see docs/diffgrpo.md)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="RFT seeds")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1, 2], help="evaluation noise seeds")
     p.add_argument("--epochs", type=int, default=4)
@@ -65,7 +88,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "--overfit-steps steps (seed: the first of --seeds), printing the group reward per step")
     p.add_argument("--overfit-steps", type=int, default=30)
     p.add_argument("--overfit-first", type=int, default=0, help="index of the first navtrain scene to overfit")
-    return p.parse_args(argv)
+    return p
 
 
 def ensure_world(args, out: Path) -> Path:
@@ -84,10 +107,44 @@ def ensure_sft(args, data_root: Path, exp_root: Path, out: Path) -> Path:
         return Path(args.sft_checkpoint)
     from diffadapter_agent.train import TrainConfig, train
 
-    result = train(TrainConfig(split="navtrain", data_root=str(data_root), exp_root=str(exp_root),
-                               out=str(out / "sft"), max_steps=args.sft_steps, batch_size=16, global_batch=16,
-                               lr=1e-3, warmup_steps=20, val_every=100, pdms_every=-1, progress=False))
+    from diffadapter_agent.demo import DemoConfig
+
+    d = DemoConfig()  # the README demo's recipe for the tiny agent (docs/demo.md)
+    result = train(TrainConfig(
+        split=args.sft_split, data_root=str(data_root), exp_root=str(exp_root), out=str(out / "sft"),
+        val_fraction=0.0, max_steps=args.sft_steps, max_minutes=60.0, batch_size=d.batch_size,
+        global_batch=d.batch_size, lr=d.lr, min_lr=d.min_lr, warmup_steps=d.warmup_steps,
+        val_every=max(args.sft_steps // 5, 1), pdms_every=-1, memo_condition=True, seed=0, progress=False,
+        agent={"seed": 0, "history_scale": d.history_scale,
+               "model": {"adapter_dim": d.adapter_dim, "history_mlp_ratio": d.history_mlp_ratio,
+                         "num_late_layers": d.num_late_layers, "ego_status_input": d.ego_status_input}}))
     return result.out_dir
+
+
+def ensure_log_split(args, data_root: Path) -> None:
+    """Split navtrain by log into navtrain_sft (SFT) and navtrain_rft (RFT, a share ``--rft-log-share``)."""
+    if args.rft_log_share <= 0:
+        return
+    import yaml
+
+    from navsim_bridge.paths import resolve_paths
+    from navsim_bridge.scenes import SceneLoader
+
+    args.sft_split, args.rft_split = "navtrain_sft", "navtrain_rft"
+    splits = data_root / "splits"
+    if (splits / "navtrain_sft.yaml").is_file() and (splits / "navtrain_rft.yaml").is_file():
+        return
+    if not 0 < args.rft_log_share < 1:
+        raise SystemExit(f"rft_experiment: --rft-log-share must lie in (0, 1), got {args.rft_log_share}")
+    base = yaml.safe_load((splits / "navtrain.yaml").read_text())
+    per_log = SceneLoader.for_split_name("navtrain", resolve_paths(str(data_root))).get_tokens_list_per_log()
+    logs = sorted(per_log)
+    rng = np.random.default_rng(0)
+    rft_logs = set(rng.choice(logs, size=max(1, round(args.rft_log_share * len(logs))), replace=False).tolist())
+    for name, chosen in (("navtrain_sft", [g for g in logs if g not in rft_logs]),
+                         ("navtrain_rft", [g for g in logs if g in rft_logs])):
+        split = {**base, "name": name, "log_names": chosen, "tokens": [t for g in chosen for t in per_log[g]]}
+        (splits / f"{name}.yaml").write_text(yaml.safe_dump(split, sort_keys=False))
 
 
 def rollout_sampler(args):
@@ -147,9 +204,10 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, chains, sp
             "stochastic": {k: float(v) for k, v in reward(tokens, np.stack(stochastic)).means().items()}}
 
 
-def sampler_table(checkpoint: Path, data_root: Path, exp_root: Path, chains) -> dict:
-    """:func:`sampler_scores` on the training split and on navtest."""
-    return {split: sampler_scores(checkpoint, data_root, exp_root, chains, split) for split in ("navtrain", "navtest")}
+def sampler_table(checkpoint: Path, data_root: Path, exp_root: Path, chains, train_split: str) -> dict:
+    """:func:`sampler_scores` on RFT's training split (key "train") and on navtest."""
+    return {"train": sampler_scores(checkpoint, data_root, exp_root, chains, train_split),
+            "navtest": sampler_scores(checkpoint, data_root, exp_root, chains, "navtest")}
 
 
 def run_rft(args, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path) -> tuple[Path, dict]:
@@ -162,7 +220,7 @@ def run_rft(args, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Pa
     ep, ttc, c = parse_weights(args.reward_weights)
     from diffadapter_agent.rft.trainer import RFTConfig
 
-    cfg = RunConfig(sft_checkpoint=str(sft), split="navtrain", out=str(out), data_root=str(data_root),
+    cfg = RunConfig(sft_checkpoint=str(sft), split=args.rft_split, out=str(out), data_root=str(data_root),
                     exp_root=str(exp_root), progress=False,
                     rft=RFTConfig(epochs=args.epochs, scenes_per_step=args.scenes_per_step, lr=args.lr,
                                   min_lr=args.min_lr, seed=seed, condition_cache_scenes=100_000,
@@ -188,7 +246,8 @@ def finished_run(args, seed: int, run_dir: Path) -> tuple[Path, dict] | None:
     same = (rft["epochs"] == args.epochs and rft["lr"] == args.lr and rft["min_lr"] == args.min_lr
             and rft["seed"] == seed and rft["scenes_per_step"] == args.scenes_per_step
             and rft["sampler"].get("method", "ddim") == args.chain_method and rft["sampler"]["eta"] == args.eta
-            and rft["sampler"]["min_std"] == args.min_std)
+            and rft["sampler"]["min_std"] == args.min_std
+            and json.loads(config_file.read_text()).get("split", "navtrain") == args.rft_split)
     summary = json.loads(summary_file.read_text())
     name = latest.read_text().strip()
     if not same or summary.get("steps") != int(name.rsplit("_", 1)[-1]):
@@ -208,7 +267,7 @@ def _seed_job(job: tuple) -> tuple[int, dict]:
     evals = [evaluate(ckpt, s, data_root, exp_root, out / "eval" / f"rft{seed}-seed{s}") for s in args.eval_seeds]
     return seed, {"checkpoint": str(ckpt), "train_summary": summary, "evals": evals,
                   "pdms_per_eval_seed": [e["PDMS"] for e in evals],
-                  "samplers": sampler_table(ckpt, data_root, exp_root, rollout_sampler(args)),
+                  "samplers": sampler_table(ckpt, data_root, exp_root, rollout_sampler(args), args.rft_split),
                   "seconds": time.time() - t0}
 
 
@@ -234,7 +293,7 @@ def overfit(args, sft: Path, data_root: Path, exp_root: Path, out: Path) -> dict
     agent.initialize()
     paths = resolve_paths(str(data_root), None, str(exp_root))
     first, n = args.overfit_first, args.overfit_scenes
-    tokens, features, scenes = split_data(agent, "navtrain", paths, None, None, first + n, 1, False, exp_root)
+    tokens, features, scenes = split_data(agent, args.rft_split, paths, None, None, first + n, 1, False, exp_root)
     tokens = tokens[first:first + n]
     ep, ttc, c = parse_weights(args.reward_weights)
     cfg = RFTConfig(epochs=args.overfit_steps, scenes_per_step=n, lr=args.lr, min_lr=args.lr, seed=args.seeds[0],
@@ -281,10 +340,10 @@ def plot(results: dict, path: Path) -> None:
     ax.set_title("navtest, pdms-eval (points: evaluation seeds)", fontsize=10)
     ax.grid(alpha=0.3)
     records = [results["sft"]] + list(results["rft"].values())
-    for offset, split, marker in ((-0.12, "navtrain", "o"), (0.12, "navtest", "s")):
+    for offset, split, marker in ((-0.12, "train", "o"), (0.12, "navtest", "s")):
         ys = [r["samplers"][split]["stochastic"]["score"] for r in records]
         ax2.scatter(np.arange(len(ys)) + offset, ys, marker=marker, label=f"{split} (training sampler)")
-    ax2.axhline(results["sft"]["samplers"]["navtrain"]["stochastic"]["score"], color="C0", lw=0.8, ls=":")
+    ax2.axhline(results["sft"]["samplers"]["train"]["stochastic"]["score"], color="C0", lw=0.8, ls=":")
     ax2.axhline(results["sft"]["samplers"]["navtest"]["stochastic"]["score"], color="C1", lw=0.8, ls=":")
     ax2.set_xticks(range(len(names)), names)
     ax2.set_ylabel("PDMS, mean of 8 stochastic chains per scene")
@@ -304,6 +363,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     data_root = ensure_world(args, out)
+    ensure_log_split(args, data_root)
     exp_root = Path(args.exp_root) if args.exp_root else out / "exp"
     sft = ensure_sft(args, data_root, exp_root, out)
     if args.overfit_scenes:
@@ -315,7 +375,7 @@ def main(argv=None) -> int:
     sft_evals = [evaluate(sft, s, data_root, exp_root, out / "eval" / f"sft-seed{s}") for s in args.eval_seeds]
     results["sft"] = {"checkpoint": str(sft), "evals": sft_evals,
                       "pdms_per_eval_seed": [e["PDMS"] for e in sft_evals],
-                      "samplers": sampler_table(sft, data_root, exp_root, rollout_sampler(args))}
+                      "samplers": sampler_table(sft, data_root, exp_root, rollout_sampler(args), args.rft_split)}
     print(f"[rft-experiment] SFT navtest PDMS {[round(e['PDMS'], 4) for e in sft_evals]}", flush=True)
     jobs = [(args, seed, sft, data_root, exp_root, out) for seed in args.seeds]
     if args.jobs > 1:
@@ -356,11 +416,12 @@ def main(argv=None) -> int:
     lines.append("")
     lines.append("Paired sampler scores (same noise for every policy), training scenes vs navtest:")
     lines.append("")
-    lines.append("| policy | navtrain deterministic | navtrain stochastic (8 chains) | navtest deterministic | "
+    lines.append(f"| policy | {args.rft_split} deterministic | {args.rft_split} stochastic (8 chains) | "
+                 "navtest deterministic | "
                  "navtest stochastic (8 chains) |")
     lines.append("| --- | --- | --- | --- | --- |")
     for name, rec in [("SFT", results["sft"])] + [(f"RFT seed {s}", r) for s, r in results["rft"].items()]:
-        tr, te = rec["samplers"]["navtrain"], rec["samplers"]["navtest"]
+        tr, te = rec["samplers"]["train"], rec["samplers"]["navtest"]
         lines.append(f"| {name} | {tr['deterministic']:.4f} | {tr['stochastic']['score']:.4f} | "
                      f"{te['deterministic']:.4f} | {te['stochastic']['score']:.4f} |")
     lines.append("")
