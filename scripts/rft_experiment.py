@@ -118,7 +118,7 @@ def ensure_sft(args, data_root: Path, exp_root: Path, out: Path) -> Path:
         agent={"seed": 0, "history_scale": d.history_scale,
                "model": {"adapter_dim": d.adapter_dim, "history_mlp_ratio": d.history_mlp_ratio,
                          "num_late_layers": d.num_late_layers, "ego_status_input": d.ego_status_input}}))
-    return result.out_dir
+    return result.out
 
 
 def ensure_log_split(args, data_root: Path) -> None:
