@@ -20,7 +20,7 @@ examples:
   diffadapter-rft --sft-checkpoint runs/sft --split navtrain --reward-weights 10,5,2 --bc-weight 1.0
 
   # the paper's 8 GPUs: 8 scenes per step on each rank = global batch 64 (rank 0 writes --out)
-  torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.rft_cli --sft-checkpoint runs/sft \
+  torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.rft_cli --sft-checkpoint runs/sft \\
       --split navtrain --scenes-per-step 8 --out runs/rft
 
 Outputs: <out>/checkpoints/step_*/ (agent checkpoints; pdms-eval --checkpoint loads them), rft_log.jsonl,

@@ -7,8 +7,8 @@ Examples:
         --global-batch 16 --lr 1e-3 --warmup-steps 20 --val-every 100
 
     # Cosmos-Reason2-8B on NAVSIM navtrain, 8 GPUs, the paper's schedule (global batch 128, 80 epochs)
-    torchrun --nproc_per_node 8 -m diffadapter_agent.train_cli --split navtrain \
-        --data-root $OPENSCENE_DATA_ROOT --maps-root $NUPLAN_MAPS_ROOT --backbone /models/Cosmos-Reason2-8B \
+    torchrun --nproc_per_node 8 -m diffadapter_agent.train_cli --split navtrain \\
+        --data-root $OPENSCENE_DATA_ROOT --maps-root $NUPLAN_MAPS_ROOT --backbone /models/Cosmos-Reason2-8B \\
         --backbone-dtype bfloat16 --num-late-layers 12 --batch-size 16 --global-batch 128 --out runs/sft-8b
 
 Re-running the same command continues from <out>/checkpoints/LATEST (use --no-resume to start over in a
