@@ -47,8 +47,12 @@ def parse_args(argv=None) -> argparse.Namespace:
             raise SystemExit(f"rft_experiment: {demo} holds no finished demo (no runs/diffadapter-tiny); run "
                              f"`diffadapter-demo --out {demo}` first")
         args.data_root = args.data_root or str(demo / "data")
-        args.exp_root = args.exp_root or str(demo)
-        args.sft_checkpoint = args.sft_checkpoint or str(demo / "runs" / "diffadapter-tiny")
+        if not args.blank_camera:  # the demo's caches and agent saw the real camera frames
+            args.exp_root = args.exp_root or str(demo)
+            args.sft_checkpoint = args.sft_checkpoint or str(demo / "runs" / "diffadapter-tiny")
+    if args.blank_camera and (args.sft_checkpoint or args.exp_root):
+        raise SystemExit("rft_experiment: --blank-camera trains its own SFT agent and caches on the blank world; "
+                         "leave out --sft-checkpoint and --exp-root")
     return args
 
 
@@ -58,6 +62,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--from-demo", metavar="DIR", help="reuse a finished `diffadapter-demo --out DIR`: its world "
                    "(DIR/data), caches (DIR) and trained tiny agent (DIR/runs/diffadapter-tiny) as the SFT checkpoint")
     p.add_argument("--data-root", help="existing synthetic (or real) dataset root; default: write <out>/world")
+    p.add_argument("--blank-camera", action="store_true",
+                   help="run on a copy of the world whose camera frames are one uniform grey image (SFT and RFT "
+                        "then see ego status and history only; see docs/diffgrpo.md, 'Results')")
     p.add_argument("--world-size", default="small", help="size of the world written when --data-root is absent")
     p.add_argument("--exp-root", help="home of the feature and scoring caches (default: <out>/exp)")
     p.add_argument("--sft-checkpoint", help="existing SFT run or checkpoint; default: train one in <out>/sft")
@@ -69,11 +76,11 @@ def _parser() -> argparse.ArgumentParser:
                         "splits navtrain_sft / navtrain_rft into the world; see docs/diffgrpo.md)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="RFT seeds")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1, 2], help="evaluation noise seeds")
-    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--scenes-per-step", type=int, default=8)
     p.add_argument("--group-size", type=int, default=8)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--min-lr", type=float, default=3e-5)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--min-lr", type=float, default=1e-5)
     p.add_argument("--bc-weight", type=float, default=0.1)
     p.add_argument("--ref-weight", type=float, default=0.05)
     p.add_argument("--reward-weights", default="5,5,2")
@@ -99,6 +106,44 @@ def ensure_world(args, out: Path) -> Path:
     root = out / "world"
     if not (root / "world.json").exists():
         write_world(root, WorldConfig(n_scenes=SIZES[args.world_size], seed=0))
+    return root
+
+
+def blank_camera_world(source: Path, root: Path) -> Path:
+    """``root``: the world ``source`` with every camera JPEG replaced by one uniform grey frame of the same size.
+
+    Logs, maps and splits are symbolic links to ``source``; the JPEGs are hard links to one grey file (copies
+    where the filesystem refuses links), so the copy costs almost no disk. The real loaders read it unchanged.
+    """
+    import os
+    import shutil
+
+    from PIL import Image
+
+    if (root / "world.json").exists():
+        return root
+    root.mkdir(parents=True, exist_ok=True)
+    for name in ("navsim_logs", "maps", "splits"):
+        if (source / name).exists() and not (root / name).exists():
+            (root / name).symlink_to((source / name).resolve())
+    frames = sorted((source / "sensor_blobs").rglob("*.jpg"))
+    if not frames:
+        raise SystemExit(f"rft_experiment: {source}/sensor_blobs holds no camera JPEGs")
+    grey = root / "grey.jpg"
+    Image.new("RGB", Image.open(frames[0]).size, (128, 128, 128)).save(grey, quality=90)
+    for path in (source / "sensor_blobs").rglob("*"):
+        if not path.is_file():
+            continue
+        target = root / "sensor_blobs" / path.relative_to(source / "sensor_blobs")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        origin = grey if path.suffix == ".jpg" else path
+        if target.exists():
+            continue
+        try:
+            os.link(origin, target)
+        except OSError:
+            shutil.copyfile(origin, target)
+    (root / "world.json").symlink_to((source / "world.json").resolve())  # last: marks the copy complete
     return root
 
 
@@ -363,6 +408,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     data_root = ensure_world(args, out)
+    if args.blank_camera:
+        data_root = blank_camera_world(data_root, out / "world_blank_camera")
     ensure_log_split(args, data_root)
     exp_root = Path(args.exp_root) if args.exp_root else out / "exp"
     sft = ensure_sft(args, data_root, exp_root, out)

@@ -146,10 +146,13 @@ def test_adapter_without_history_and_history_required():
 
 
 def test_readout_applies_the_given_final_norm():
+    torch.manual_seed(0)
     readout = TrajectoryReadout(16, 3)
     norm = torch.nn.LayerNorm(16, elementwise_affine=False)
-    z = torch.randn(4, 8, 16)
-    assert torch.allclose(readout(z, norm), readout(10 * z, norm), atol=1e-6)
+    z = torch.randn(4, 8, 16, generator=torch.Generator().manual_seed(1))
+    # the norm removes the scale: equal up to LayerNorm's eps (relative ~ eps / var = 1e-5)
+    assert torch.allclose(readout(z, norm), readout(10 * z, norm), rtol=0, atol=1e-4)
+    assert not torch.allclose(readout(z, norm), readout(z, torch.nn.Identity()), atol=1e-3)
     assert readout(z, norm).shape == (4, 8, 3)
 
 
