@@ -88,20 +88,13 @@ def agree(flag: bool, info: DistInfo) -> bool:
 
 
 def average_gradients(params: Sequence[torch.nn.Parameter], info: DistInfo) -> None:
-    """All-reduce (mean) the gradients of `params` across ranks in one flat buffer."""
+    """All-reduce (mean) the gradients of `params` across ranks: :func:`sum_gradients`, then divide by the ranks."""
     if info.world_size <= 1:
         return
-    import torch.distributed as dist
-
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= info.world_size
-    offset = 0
-    for p, g in zip(params, grads):
-        n = g.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
-        offset += n
+    sum_gradients(params, info)
+    for p in params:
+        if p.grad is not None:
+            p.grad.div_(info.world_size)
 
 
 def sum_gradients(params: Sequence[torch.nn.Parameter], info: DistInfo) -> None:

@@ -30,6 +30,13 @@ def oracle_eps_fn(x0: torch.Tensor):
     return eps_fn
 
 
+def hand_x0(net, x, t, a):
+    """The clipped clean estimate of the appendix, written out by hand: clip((x - sqrt(1-a) eps) / sqrt(a))."""
+    with torch.no_grad():
+        eps = net(x, torch.full((x.shape[0],), t))
+    return ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-1, 1)
+
+
 class LinearEps(torch.nn.Module):
     """A small differentiable stand-in for the network: eps = tanh(W x + b_t)."""
 
@@ -127,10 +134,7 @@ def test_x0_projection_chains_are_the_deterministic_sampler_plus_noise(eta):
     ts = list(noisy.timesteps) + [-1]
     for k in range(5):
         a, an = SCHED.alpha_bar(ts[k]), SCHED.alpha_bar(ts[k + 1])
-        x = noisy.states[:, k]
-        with torch.no_grad():
-            eps = net(x, torch.full((3,), ts[k]))
-        mu = math.sqrt(an) * ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-1, 1)
+        mu = math.sqrt(an) * hand_x0(net, noisy.states[:, k], ts[k], a)
         np.testing.assert_allclose(noisy.means[:, k].numpy(), mu.numpy(), rtol=1e-10, atol=1e-12)
     lp = chain_log_prob(net, SCHED, noisy.states, cfg, batch_steps=True)
     torch.testing.assert_close(lp, noisy.log_probs, rtol=1e-12, atol=1e-10)
@@ -157,9 +161,7 @@ def test_chain_log_prob_equals_independent_gaussian_densities():
     for k in range(5):
         a, an = SCHED.alpha_bar(ts[k]), SCHED.alpha_bar(ts[k + 1])
         x = chain.states[:, k]
-        with torch.no_grad():
-            eps = net(x, torch.full((3,), ts[k]))
-        x0 = ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-1, 1)
+        x0 = hand_x0(net, x, ts[k], a)
         eps_c = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
         sigma = math.sqrt((1 - an) / (1 - a) * (1 - a / an))
         mu = math.sqrt(an) * x0 + math.sqrt(max(1 - an - sigma**2, 0.0)) * eps_c
