@@ -42,6 +42,7 @@ import torch
 
 from .checkpoint import (Checkpoint, CheckpointError, check_state_dict, load_checkpoint, save_checkpoint)
 from .config import DiffAdapterConfig
+from .distributed import check_device
 from .diffusion import NoiseSchedule, NoiseScheduleConfig, PoseNormalizer, SamplerConfig, denoising_loss, sample
 from .navsim_compat import (NUM_POSES, AbstractAgent, AbstractFeatureBuilder, AbstractTargetBuilder, SensorConfig,
                             Trajectory, current_frame_sensor_config, init_abstract_agent, make_trajectory)
@@ -106,6 +107,8 @@ class DiffAdapterAgent(AbstractAgent):
         lr, min_lr, warmup_steps, total_steps, weight_decay: `get_optimizers` (NAVSIM's trainer).
     """
 
+    requires_checkpoint = True  # evaluation harnesses (pdms-eval) refuse to run it on random weights
+
     def __init__(self, checkpoint_path: Optional[str] = None, backbone: str = TINY,
                  backbone_dtype: Optional[str] = None, model: Optional[Mapping[str, Any]] = None,
                  sampler: Optional[Mapping[str, Any]] = None, device: str = "cpu", seed: int = 0,
@@ -115,7 +118,7 @@ class DiffAdapterAgent(AbstractAgent):
                  total_steps: int = 10_000, weight_decay: float = 1e-4) -> None:
         init_abstract_agent(self, requires_scene=False)
         self._checkpoint_path = checkpoint_path
-        self._device = torch.device(device)
+        self._device = check_device(device)
         self._seed = int(seed)
         self._optim = OptimConfig(lr=lr, min_lr=min_lr, warmup_steps=warmup_steps, total_steps=total_steps,
                                   weight_decay=weight_decay)

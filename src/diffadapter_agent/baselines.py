@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
+from .distributed import check_device
 from .navsim_compat import (
     NUM_POSES,
     POSE_INTERVAL_S,
@@ -104,6 +105,7 @@ class EgoStatusMLPAgent(AbstractAgent):
     """NAVSIM's ego-status MLP baseline (8 -> 3 x hidden -> 8 x 3, L1 loss, Adam)."""
 
     checkpoint_kind = "ego_status_mlp"
+    requires_checkpoint = True  # evaluation harnesses (pdms-eval) refuse to run it on random weights
 
     def __init__(self, hidden_layer_dim: int = 512, lr: float = 1e-4, checkpoint_path: Optional[str] = None,
                  device: str = "cpu") -> None:
@@ -111,7 +113,7 @@ class EgoStatusMLPAgent(AbstractAgent):
         self._hidden = int(hidden_layer_dim)
         self._lr = float(lr)
         self._checkpoint_path = checkpoint_path
-        self._device = torch.device(device)
+        self._device = check_device(device)
         self._mlp = torch.nn.Sequential(
             torch.nn.Linear(8, self._hidden), torch.nn.ReLU(),
             torch.nn.Linear(self._hidden, self._hidden), torch.nn.ReLU(),

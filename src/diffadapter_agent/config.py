@@ -127,10 +127,20 @@ class DiffAdapterConfig:
         """A config for the tiny offline backbone (`backbone.tiny`): K = 2, a 32-wide bottleneck, 4 heads."""
         base = dict(num_late_layers=2, adapter_dim=32, adapter_heads=4, timestep_embed_dim=32)
         base.update(overrides)
+        cls.check_fields(base)
         return cls(**base)
 
     def replace(self, **changes: Any) -> "DiffAdapterConfig":
+        self.check_fields(changes)
         return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def check_fields(cls, data: Mapping[str, Any]) -> None:
+        """ValueError naming every key of ``data`` that is not a field."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown DiffAdapterConfig field(s): {unknown}; known: {', '.join(sorted(known))}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,8 +148,5 @@ class DiffAdapterConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "DiffAdapterConfig":
         """Inverse of `to_dict`; unknown keys raise ValueError naming them."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown DiffAdapterConfig field(s): {unknown}")
+        cls.check_fields(data)
         return cls(**dict(data))

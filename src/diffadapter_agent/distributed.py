@@ -60,10 +60,34 @@ def shutdown(info: DistInfo) -> None:
         dist.destroy_process_group()
 
 
+def check_device(name: str | torch.device) -> torch.device:
+    """``name`` as a torch device that exists here; ValueError naming the problem otherwise.
+
+    Catches what torch would report later with a traceback: an unknown device string (``bogus``), ``cuda``
+    without a usable CUDA (a CPU-only torch or no GPU), and a GPU index beyond the visible devices.
+    """
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown device {str(name)!r}: use cpu, cuda, cuda:N (or auto where offered)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise ValueError(f"device {str(name)!r} requested but CUDA is not available ({why}); use --device cpu")
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise ValueError(f"device {str(name)!r} does not exist: {count} CUDA device(s) are visible")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {str(name)!r} requested but MPS is not available here; use --device cpu")
+    elif device.type not in ("cpu", "meta", "mps"):
+        raise ValueError(f"unsupported device {str(name)!r}: use cpu, cuda or cuda:N")
+    return device
+
+
 def resolve_device(name: str, info: DistInfo) -> torch.device:
-    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is available, else ``cpu``; any other name as given."""
+    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is available, else ``cpu``; any other name checked and as given."""
     if name != "auto":
-        return torch.device(name)
+        return check_device(name)
     if torch.cuda.is_available():
         return torch.device(f"cuda:{info.local_rank}")
     return torch.device("cpu")

@@ -99,6 +99,13 @@ def _model_args(pairs: Sequence[str]) -> dict:
             out[key] = json.loads(value)
         except json.JSONDecodeError:
             out[key] = value
+    if out:  # unknown fields fail here, before any data is read
+        from .config import DiffAdapterConfig
+
+        try:
+            DiffAdapterConfig.check_fields(out)
+        except ValueError as err:
+            raise ValueError(f"--model-arg: {err}") from None
     return out
 
 

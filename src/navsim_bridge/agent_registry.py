@@ -96,6 +96,44 @@ def import_agent_class(path: str) -> type:
         raise AgentLoadError(f"module {module_name!r} has no attribute {attr!r}") from None
 
 
+AGENT_METHODS = ("initialize", "get_sensor_config")  # besides compute_trajectory or compute_trajectories
+
+
+def check_agent_class(obj: Any, path: str) -> type:
+    """`obj` itself when it looks like a NAVSIM agent class; else AgentLoadError saying what it is instead."""
+    if not inspect.isclass(obj):
+        raise AgentLoadError(f"{path} is not an agent class but a {type(obj).__name__}")
+    missing = [m for m in AGENT_METHODS if not callable(getattr(obj, m, None))]
+    if not any(callable(getattr(obj, m, None)) for m in ("compute_trajectory", "compute_trajectories")):
+        missing.append("compute_trajectory")
+    if missing:
+        raise AgentLoadError(f"{path} is not an agent: class {obj.__name__} has no {', '.join(missing)} "
+                             f"(an agent implements NAVSIM's AbstractAgent)")
+    return obj
+
+
+def coerce_argument(agent: str, name: str, value: Any, default: Any) -> Any:
+    """`value` checked against the type of the parameter's default (int, float, bool, str; others pass).
+
+    A float parameter also takes an int or a numeric string (YAML reads ``1e-4`` as a string); anything else of
+    the wrong type is an AgentLoadError naming the argument.
+    """
+    if default is None or default is inspect.Parameter.empty or not isinstance(default, (bool, int, float, str)):
+        return value
+    expected = type(default)
+    if expected is float and isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, expected) and (expected is bool or not isinstance(value, bool)):
+        return value
+    raise AgentLoadError(f"agent {agent!r}: argument {name}={value!r} must be a {expected.__name__} "
+                         f"(default {default!r}), got a {type(value).__name__}")
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """Picklable description of an agent: import path + constructor keyword arguments."""
@@ -108,10 +146,14 @@ class AgentSpec:
                   **kwargs: Any) -> "AgentSpec":
         """Resolve `name`; `checkpoint` becomes `checkpoint_path=` and `device` `device=` when the class takes them."""
         path = resolve_agent_path(name)
-        agent_cls = import_agent_class(path)
+        agent_cls = check_agent_class(import_agent_class(path), path)
         params = inspect.signature(agent_cls.__init__).parameters
         takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-        extra = dict(kwargs)
+        extra = {k: coerce_argument(name, k, v, params[k].default) if k in params else v for k, v in kwargs.items()}
+        if checkpoint is None and extra.get("checkpoint_path") is None and getattr(agent_cls, "requires_checkpoint",
+                                                                                    False):
+            raise AgentLoadError(f"agent {name!r} ({path}) needs trained weights: pass --checkpoint (a checkpoint "
+                                 f"or training run directory); without one it would run on random weights")
         if checkpoint is not None:
             if "checkpoint_path" not in params and not takes_any:
                 raise AgentLoadError(f"agent {name!r} ({path}) takes no checkpoint (no 'checkpoint_path' argument)")

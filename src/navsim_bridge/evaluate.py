@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field, replace
@@ -71,6 +72,7 @@ class EvalConfig:
     out: str | None = None  # output folder; default <exp_root or .>/pdms_eval/<agent>-<split>
     workers: int = 1  # local processes (1 = this process)
     ray_address: str | None = None  # Ray cluster address or "auto"; overrides `workers`
+    ray_timeout_s: float = 60.0  # [s] to reach the Ray head node before giving up with an error
     gpus: tuple[str, ...] = ()  # local workers: worker k sees only GPU gpus[k % len] (CUDA_VISIBLE_DEVICES)
     gpus_per_worker: float = 0.0  # Ray: GPUs reserved per actor (Ray then sets each actor's CUDA_VISIBLE_DEVICES)
     batch_size: int = 16  # scenes per agent call
@@ -88,6 +90,10 @@ class EvalConfig:
             raise EvaluationError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.plots < 0:
             raise EvaluationError(f"plots must be >= 0, got {self.plots}")
+        if not self.ray_timeout_s > 0 or not math.isfinite(self.ray_timeout_s):
+            raise EvaluationError(f"ray timeout must be a positive number of seconds, got {self.ray_timeout_s}")
+        if self.max_scenes is not None and self.max_scenes < 1:
+            raise EvaluationError(f"max_scenes must be >= 1, got {self.max_scenes}")
 
 
 @dataclass(frozen=True)
@@ -150,26 +156,36 @@ def scoring_scene_from_cache(cached: Mapping[str, Any], token: str, cache_dir: P
     return scene_from_dict(cached_scenario(cached, token, cache_dir))
 
 
-def missing_caches(cache_dir: Path, per_log: Mapping[str, Sequence[str]]) -> list[str]:
-    """Tokens of `per_log` without a scoring cache in `cache_dir`."""
+def missing_caches(cache_dir: Path, per_log: Mapping[str, Sequence[str]], strict: bool = False) -> list[str]:
+    """Tokens of `per_log` without a scoring cache in `cache_dir`.
+
+    `strict`: an unreadable cache file (corrupt, truncated, a directory) raises CacheStoreError naming it;
+    otherwise its tokens count as missing (building rewrites the file).
+    """
     missing = []
     for log_name, tokens in per_log.items():
-        have = cache_store.cached_tokens(cache_dir, log_name)
+        have = cache_store.cached_tokens(cache_dir, log_name, strict=strict)
         missing.extend(t for t in tokens if t not in have)
     return missing
 
 
 def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequence[str], workers: int,
-                 progress: bool | None = None) -> None:
-    """Build the scoring caches of `tokens` with the bridge's metric caching (`navsim-bridge cache`)."""
+                 progress: bool | None = None) -> dict[str, str]:
+    """Build the scoring caches of `tokens` with the bridge's metric caching (`navsim-bridge cache`).
+
+    Returns token -> reason for every scene whose cache could not be built (it is scored as invalid).
+    """
     from .cache.runner import build_split_cache
 
+    if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
+        raise EvaluationError(f"scoring-cache folder {cache_dir} is not a directory")
     summary = build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(), cache_dir,
                                 workers=workers, tokens=list(tokens), progress=progress is not False)
     if summary.failures:
         token, log_name, error = summary.failures[0]
         print(f"pdms-eval: {len(summary.failures)} scoring cache(s) could not be built (they are scored as "
               f"invalid), e.g. {token} ({log_name}): {error}")
+    return {token: error for token, _, error in summary.failures}
 
 
 # ------------------------------------------------------------------------------------------------ one worker
@@ -217,7 +233,7 @@ class Worker:
                                max_scenes=None)
         loader = SceneLoader(self.paths.log_dir(self.split.data_split), scene_filter,
                              self.paths.sensor_dir(self.split.data_split))
-        cached = cache_store.cached_tokens(self.cache_dir, task.log_name)  # token -> interchange dict
+        cached = cache_store.cached_tokens(self.cache_dir, task.log_name, strict=True)  # token -> interchange dict
         for i in range(0, len(task.tokens), self.batch_size):
             self._run_batch(loader, cached, task.tokens[i:i + self.batch_size], task.log_name, result)
         result.seconds = time.perf_counter() - start
@@ -297,10 +313,40 @@ def _check_poses(poses: Any, count: int) -> np.ndarray:
     return array
 
 
+MAP_REACH_M = 200.0  # [m] caches hold the drivable map within 100 m (a square) of the ego: farther = broken
+
+
+class ScoringSceneError(ValueError):
+    """A scoring cache that would score every trajectory 0 for a reason unrelated to the trajectory."""
+
+
+def check_scoring_scene(scene: Any) -> None:
+    """Refuse a scoring scene whose map cannot judge the ego: an empty map, or an ego far from every map object.
+
+    Either would give DAC 0 (PDMS 0) for any trajectory, a silent zero; typical causes are a map file that
+    does not cover the log and poses in other units or another frame than the map (e.g. km vs m, local vs UTM).
+    """
+    if not scene.map_objects:
+        raise ScoringSceneError(f"scoring cache of {scene.token}: the map is empty (no drivable-area polygon); "
+                                f"every trajectory would fail drivable-area compliance")
+    import shapely
+
+    x, y = (float(v) for v in scene.ego.rear_axle[:2])
+    ego = shapely.Point(x, y)
+    distance = min(float(shapely.distance(ego, obj.polygon)) for obj in scene.map_objects)
+    if not distance <= MAP_REACH_M:
+        far = f"{distance / 1000:.0f} km" if distance >= 10_000 else f"{distance:.0f} m"
+        raise ScoringSceneError(f"scoring cache of {scene.token}: the ego at ({x:.1f}, {y:.1f}) is {far} from the "
+                                f"nearest map polygon (a cache holds the map within 100 m); the poses and the map "
+                                f"disagree on units or frame")
+
+
 def _scene_from_dict(scenario: dict) -> Any:
     from pdms import scene_from_dict
 
-    return scene_from_dict(scenario)
+    scene = scene_from_dict(scenario)
+    check_scoring_scene(scene)
+    return scene
 
 
 def _score(scoring_scene: Any, poses: np.ndarray, details: bool = False) -> Any:
@@ -315,17 +361,28 @@ _PROCESS_WORKER: dict[str, Worker] = {}
 
 def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
                   threads: int, gpus: tuple[str, ...] = ()) -> None:
+    """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
+    (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
     import multiprocessing as mp
 
+    from .cache.runner import exit_with_parent
+
+    exit_with_parent()
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     if gpus:  # before anything imports torch in this fresh (spawned) process
         identity = getattr(mp.current_process(), "_identity", ()) or (1,)
         os.environ["CUDA_VISIBLE_DEVICES"] = gpus[(identity[0] - 1) % len(gpus)]
-    _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size)
+    try:
+        _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size)
+    except Exception as err:  # noqa: BLE001 - reported by _run_in_process
+        message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+        _PROCESS_WORKER["error"] = EvaluationError(message or type(err).__name__)
 
 
 def _run_in_process(task: LogTask) -> TaskResult:
+    if "error" in _PROCESS_WORKER:
+        raise _PROCESS_WORKER["error"]
     return _PROCESS_WORKER["worker"].run(task)
 
 
@@ -364,13 +421,49 @@ def _iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
             raise
 
 
+RAY_GCS_PORT = 6379  # Ray's default head-node (GCS) port: `ray start --head`
+RAY_CLIENT_PORT = 10001  # Ray Client's default port: ray://host
+
+
+def probe_ray_address(address: str, timeout_s: float) -> None:
+    """EvaluationError unless a TCP connection to the Ray head node of `address` opens within `timeout_s`.
+
+    `ray.init` retries an unreachable head for minutes; this check fails fast with the address in the message.
+    Forms: ``host:port`` / ``host`` (the GCS, port 6379) and ``ray://host[:port]`` (Ray Client, port 10001).
+    """
+    import socket
+
+    client = address.startswith("ray://")
+    rest = address[len("ray://"):] if client else address
+    host, sep, port_text = rest.rstrip("/").rpartition(":")
+    if not sep:
+        host, port_text = rest.rstrip("/"), ""
+    try:
+        port = int(port_text) if port_text else (RAY_CLIENT_PORT if client else RAY_GCS_PORT)
+    except ValueError:
+        raise EvaluationError(f"--ray {address!r}: the port {port_text!r} is not a number") from None
+    if not host:
+        raise EvaluationError(f"--ray {address!r}: no host name")
+    try:
+        with socket.create_connection((host.strip("[]"), port), timeout=timeout_s):
+            pass
+    except socket.timeout:
+        raise EvaluationError(f"cannot reach the Ray cluster at {address!r} ({host}:{port}): no answer within "
+                              f"{timeout_s:g} s (see --ray-timeout)") from None
+    except OSError as err:
+        raise EvaluationError(f"cannot reach the Ray cluster at {address!r} ({host}:{port}): "
+                              f"{err.strerror or err}") from None
+
+
 def _iter_ray(tasks: Sequence[LogTask], make_worker: tuple, address: str, workers: int,
-              gpus_per_worker: float = 0.0) -> Iterable[TaskResult]:
+              gpus_per_worker: float = 0.0, timeout_s: float = 60.0) -> Iterable[TaskResult]:
     try:
         import ray
         from ray.util import ActorPool
     except ImportError:
         raise EvaluationError("--ray needs Ray: pip install 'ray>=2.9' (or pip install 'diffadapter-vla[ray]')") from None
+    if address not in ("local", "auto"):
+        probe_ray_address(address, timeout_s)
     ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
     try:
         n_actors = workers if workers > 1 else max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -464,6 +557,99 @@ def format_summary_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+@dataclass
+class ResumeState:
+    """What an earlier run in the same `--out` finished: rows, trajectories and failures of the same tokens."""
+
+    rows: list[dict]  # NAVSIM result rows of finished tokens
+    trajectories: dict[str, np.ndarray]  # token -> (8, 3) of every valid finished row
+    failures: list[dict]  # one entry per invalid finished row
+    dropped: list[str]  # tokens found in scores.csv but not finished consistently (scored again)
+
+
+class _ResultFiles(IncrementalResults):
+    """`IncrementalResults` that writes the side files (trajectories, failures) *before* `scores.csv`.
+
+    A resume trusts `scores.csv` only where the side files agree with it (see `read_resume_state`), so a kill at
+    any point between the writes leaves a folder that resumes exactly: nothing lost, nothing duplicated.
+    """
+
+    def __init__(self, *args: Any, write_side_files: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._write_side_files = write_side_files
+
+    def flush(self) -> None:
+        self._write_side_files()
+        super().flush()
+
+
+def _strip_torn_line(path: Path) -> str | None:
+    """Cut a last line that has no newline (a file torn while written by something else); returns that line."""
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return None
+    cut = data.rfind(b"\n") + 1
+    tmp = path.with_suffix(".torn.tmp")
+    tmp.write_bytes(data[:cut])
+    os.replace(tmp, path)
+    return data[cut:].decode("utf-8", "replace")
+
+
+def read_resume_state(out: Path, wanted: set[str]) -> ResumeState:
+    """The finished tokens of `out` (restricted to `wanted`) with their trajectories and failures.
+
+    A row of `scores.csv` counts as finished only when it is whole and its side-file entry exists: a valid row
+    needs finite metrics and a trajectory in `trajectories.csv`, an invalid row a line in `failures.csv`. Any
+    other row (torn, NaN metrics, side entry missing) is dropped and scored again; side entries of tokens
+    that are not finished are dropped too, so the rewritten files hold each token once.
+    """
+    from pdms.csv_io import METRIC_COLUMNS, TrajectoryCSVError
+
+    csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
+    dropped: list[str] = []
+    rows: list[dict] = []
+    if csv_path.exists():
+        if not csv_path.is_file():
+            raise EvaluationError(f"{csv_path} is not a file")
+        torn = _strip_torn_line(csv_path)
+        if torn:
+            dropped.append(torn.split(",")[1] if torn.count(",") >= 1 else torn)
+        try:
+            rows = [r for r in read_results_csv(csv_path) if r["token"] in wanted] if csv_path.stat().st_size else []
+        except TrajectoryCSVError as err:
+            raise EvaluationError(f"cannot resume from {csv_path}: {err}; delete {out} to start over") from None
+    trajectories: dict[str, np.ndarray] = {}
+    if traj_path.exists():
+        try:
+            trajectories = dict(read_trajectories(traj_path).trajectories)
+        except TrajectoryCSVError:
+            trajectories = {}  # unreadable: every valid row is scored again
+    try:
+        failures = {f["token"]: f for f in _read_failures(fail_path)}
+    except Exception:  # noqa: BLE001 - an unreadable side file only means those tokens are scored again
+        failures = {}
+    kept: list[dict] = []
+    for row in rows:
+        if row["valid"]:
+            whole = all(not math.isnan(row[c]) for c in METRIC_COLUMNS)
+            ok = whole and row["token"] in trajectories
+        else:
+            ok = row["token"] in failures
+        (kept if ok else dropped).append(row if ok else row["token"])
+    done = {r["token"] for r in kept}
+    return ResumeState(
+        rows=kept,
+        trajectories={t: p for t, p in trajectories.items() if t in done},
+        failures=[failures[r["token"]] for r in kept if not r["valid"]],
+        dropped=[t for t in dropped if t],
+    )
+
+
+def _check_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise EvaluationError(f"--out {out} exists and is not a directory")
+
+
 def evaluate(cfg: EvalConfig) -> EvalResult:
     """Run the whole evaluation described by `cfg` (resuming in `out` if it holds an unfinished run)."""
     from tqdm import tqdm
@@ -474,39 +660,53 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
         split = replace(split, scene_filter=replace(split.scene_filter, max_scenes=cfg.max_scenes))
     spec = AgentSpec.from_name(cfg.agent, checkpoint=cfg.checkpoint, device=cfg.device, **dict(cfg.agent_kwargs))
     out = Path(cfg.out) if cfg.out else default_out_dir(cfg, paths)
-    _check_run_file(out, _run_identity(cfg, spec))
+    _check_out_dir(out)
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else paths.default_cache_dir(split.name)
 
     per_log = SceneLoader(paths.log_dir(split.data_split), split.scene_filter).get_tokens_list_per_log()
     order = [t for tokens in per_log.values() for t in tokens]
     if not order:
         raise EvaluationError(f"split {split.name!r} selects no scenes")
-    missing = missing_caches(cache_dir, per_log)
+    _check_run_file(out, _run_identity(cfg, spec))
+
+    csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
+    resume = read_resume_state(out, set(order))
+    if resume.dropped:
+        print(f"pdms-eval: {len(resume.dropped)} row(s) of {csv_path} are torn or lack their trajectory/failure "
+              f"entry (e.g. {resume.dropped[0]}); they are scored again", file=sys.stderr)
+    done = {r["token"] for r in resume.rows}
+    todo = {log: [t for t in tokens if t not in done] for log, tokens in per_log.items()}
+    todo = {log: tokens for log, tokens in todo.items() if tokens}
+
+    missing = missing_caches(cache_dir, todo, strict=not cfg.build_missing_caches)
+    cache_failures: dict[str, str] = {}
     if missing:
         if not cfg.build_missing_caches:
             raise EvaluationError(f"{len(missing)} scoring caches missing in {cache_dir} (e.g. {missing[0]}); "
                                   f"build them with: navsim-bridge cache --split {cfg.split}")
-        build_caches(paths, split, cache_dir, missing, workers=cfg.workers, progress=cfg.progress)
+        cache_failures = build_caches(paths, split, cache_dir, missing, workers=cfg.workers, progress=cfg.progress)
 
-    csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
-    wanted = set(order)
-    existing = [r for r in read_results_csv(csv_path) if r["token"] in wanted] if csv_path.exists() else []
-    trajectories: dict[str, np.ndarray] = {}
-    if traj_path.exists():
-        trajectories = dict(read_trajectories(traj_path).trajectories)
-    failures = _read_failures(fail_path)
+    trajectories = resume.trajectories
+    failures = resume.failures
+    log_of = {t: log for log, tokens in per_log.items() for t in tokens}
+    failed_rows = []
+    for token, reason in cache_failures.items():  # scored invalid here, with the caching error as the reason
+        failed_rows.append(invalid_row(token))
+        failures.append({"token": token, "log_name": log_of.get(token, ""), "stage": "cache", "error": reason})
 
     def write_side_files() -> None:
         write_trajectories(traj_path, trajectories)
         _write_failures(fail_path, failures)
 
-    store = IncrementalResults(csv_path, order, existing, cfg.flush_interval_s, on_flush=write_side_files)
-    done = {r["token"] for r in existing}
-    tasks = plan_tasks(per_log, done, chunk=4 * cfg.batch_size)
+    store = _ResultFiles(csv_path, order, resume.rows, cfg.flush_interval_s, write_side_files=write_side_files)
+    store.add(failed_rows)
+    skip = done | set(cache_failures)
+    tasks = plan_tasks(per_log, skip, chunk=4 * cfg.batch_size)
     make_worker = (spec, split, paths, cache_dir, cfg.batch_size)
-    backend = (_iter_ray(tasks, make_worker, cfg.ray_address, cfg.workers, cfg.gpus_per_worker) if cfg.ray_address
+    backend = (_iter_ray(tasks, make_worker, cfg.ray_address, cfg.workers, cfg.gpus_per_worker, cfg.ray_timeout_s)
+               if cfg.ray_address
                else _iter_local(tasks, make_worker, cfg.workers, cfg.gpus))
-    bar = tqdm(total=len(order), initial=len(done), unit="scene", desc=f"pdms-eval {split.name}",
+    bar = tqdm(total=len(order), initial=len(skip), unit="scene", desc=f"pdms-eval {split.name}",
                disable=None if cfg.progress is None else not cfg.progress, dynamic_ncols=True)
     try:
         for result in backend:

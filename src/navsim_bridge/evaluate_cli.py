@@ -28,7 +28,11 @@ def _agent_arg(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"--agent-arg must look like KEY=VALUE, got {text!r}")
-    return key, yaml.safe_load(value)
+    try:
+        return key, yaml.safe_load(value)
+    except yaml.YAMLError as err:
+        reason = " ".join(str(getattr(err, "problem", None) or err).split())
+        raise argparse.ArgumentTypeError(f"{key}: the value {value!r} is not valid YAML ({reason})") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ray", metavar="ADDRESS",
                      help="run per-log tasks on Ray actors: a cluster address, 'auto' (the running cluster) or "
                           "'local' (start Ray here); needs pip install ray")
+    run.add_argument("--ray-timeout", type=float, default=60.0, metavar="S",
+                     help="with --ray: seconds to wait for the cluster to answer before giving up with an error "
+                          "(default: %(default)s)")
     run.add_argument("--gpus", help="comma-separated GPU ids for the local workers: worker k gets GPU k mod n "
                                     "(e.g. --workers 8 --gpus 0,1,2,3,4,5,6,7 --device cuda)")
     run.add_argument("--gpus-per-worker", type=float, default=0.0,
@@ -89,6 +96,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             split=args.split, agent=args.agent, checkpoint=args.checkpoint, agent_kwargs=dict(args.agent_arg),
             device=args.device, data_root=args.data_root, maps_root=args.maps_root, exp_root=args.exp_root,
             cache_dir=args.cache_dir, out=args.out, workers=args.workers, ray_address=args.ray,
+            ray_timeout_s=args.ray_timeout,
             gpus=tuple(g.strip() for g in args.gpus.split(",") if g.strip()) if args.gpus else (),
             gpus_per_worker=args.gpus_per_worker, batch_size=args.batch_size, max_scenes=args.max_scenes, build_missing_caches=not args.no_build_caches,
             plots=args.plots, plot_tokens=tuple(args.plot_token),

@@ -14,6 +14,7 @@ files); NAVSIM's ``train_test_split/<name>.yaml`` + ``scene_filter/<filter>.yaml
 """
 from __future__ import annotations
 
+import difflib
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -24,6 +25,7 @@ import yaml
 
 from .logs import Frame, absolute_to_relative, frames_ego_poses, list_log_files, load_log
 
+SPLIT_KEYS = frozenset({"data_split", "defaults", "name", "scene_filter"})  # a split file's own keys
 NAVSIM_SPLIT_SUBDIR = Path("navsim/planning/script/config/common/train_test_split")
 INTERVAL_S = 0.5  # NAVSIM_INTERVAL_LENGTH: key frames are 0.5 s apart
 
@@ -80,12 +82,36 @@ class SceneFilter:
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known - {"_target_", "_convert_"}
         if unknown:
-            raise SplitError(f"{source}: unknown scene-filter field(s) {sorted(unknown)}")
+            raise SplitError(f"{source}: unknown scene-filter field(s) {sorted(unknown)}{_did_you_mean(unknown, known)}")
         kwargs = {k: v for k, v in data.items() if k in known}
         try:
             return cls(**kwargs)
         except TypeError as err:
             raise SplitError(f"{source}: {err}") from None
+
+
+def _did_you_mean(unknown: set[str], known: set[str]) -> str:
+    hints = [f"{u!r} -> {m[0]!r}" for u in sorted(unknown) for m in [difflib.get_close_matches(u, known, n=1)] if m]
+    return f" (did you mean {', '.join(hints)}?)" if hints else f"; known: {', '.join(sorted(known))}"
+
+
+def check_selection(scene_filter: SceneFilter, logs_found: Sequence[str], tokens_found: set[str],
+                    log_dir: Path) -> None:
+    """SplitError when the filter names logs or tokens that the log folder does not provide.
+
+    NAVSIM keeps whatever matches, so a typo or a split for another data folder silently narrows the
+    selection; the bridge refuses it. Tokens are checked only when ``max_scenes`` did not cut the loading.
+    """
+    if scene_filter.log_names is not None:
+        absent = sorted(set(scene_filter.log_names) - set(logs_found))
+        if absent:
+            raise SplitError(f"{len(absent)} log(s) named by the split are not in {log_dir}: "
+                             f"{', '.join(absent[:5])}{' ...' if len(absent) > 5 else ''}")
+    if scene_filter.tokens is not None:
+        absent = [t for t in dict.fromkeys(scene_filter.tokens) if t not in tokens_found]
+        if absent:
+            raise SplitError(f"{len(absent)} token(s) named by the split are not scenes of the logs in {log_dir} "
+                             f"under its filter: {', '.join(absent[:5])}{' ...' if len(absent) > 5 else ''}")
 
 
 @dataclass(frozen=True)
@@ -173,7 +199,8 @@ class SceneLoader:
         self.sensor_blobs_path = None if sensor_blobs_path is None else Path(sensor_blobs_path)
         self._scenes: dict[str, SceneWindow] = {}
         self._log_of: dict[str, str] = {}
-        for path in list_log_files(self.log_dir, scene_filter.log_names):
+        files = list_log_files(self.log_dir, scene_filter.log_names)
+        for path in files:
             if self._full():
                 break
             for window in split_windows(load_log(path), scene_filter):
@@ -185,6 +212,8 @@ class SceneLoader:
                 self._log_of[window.token] = path.stem
                 if self._full():
                     break
+        if not self._full():
+            check_selection(scene_filter, [p.stem for p in files], set(self._scenes), self.log_dir)
 
     @classmethod
     def for_split(cls, split: "Split", paths: Any) -> "SceneLoader":
@@ -262,7 +291,8 @@ def index_scenes(log_dir: Path, scene_filter: SceneFilter) -> list[LogScenes]:
     seen: dict[str, str] = {}
     count = 0
     cap = scene_filter.max_scenes
-    for path in list_log_files(Path(log_dir), scene_filter.log_names):
+    files = list_log_files(Path(log_dir), scene_filter.log_names)
+    for path in files:
         if cap is not None and count >= cap:
             break
         tokens: list[str] = []
@@ -278,6 +308,8 @@ def index_scenes(log_dir: Path, scene_filter: SceneFilter) -> list[LogScenes]:
                 break
         if tokens:
             out.append(LogScenes(tokens=tuple(tokens), log_name=path.stem, path=path, map_name=map_name))
+    if cap is None or count < cap:
+        check_selection(scene_filter, [p.stem for p in files], set(seen), Path(log_dir))
     return out
 
 
@@ -318,14 +350,17 @@ def parse_split_file(path: Path, name: str | None = None) -> Split:
     data_split = data.get("data_split")
     if not isinstance(data_split, str) or not data_split:
         raise SplitError(f"split file {path}: missing 'data_split' (the folder below navsim_logs/)")
+    known = SPLIT_KEYS | {f.name for f in fields(SceneFilter)} | {"_target_", "_convert_"}
+    unknown = set(data) - known
+    if unknown:
+        raise SplitError(f"split file {path}: unknown key(s) {sorted(unknown)}{_did_you_mean(unknown, known)}")
     scene_filter = _filter_from_defaults(data, path)
     if scene_filter is None:
         nested = data.get("scene_filter")
         if isinstance(nested, dict):
             scene_filter = SceneFilter.from_mapping(nested, str(path))
         else:
-            top = {k: v for k, v in data.items() if k not in ("data_split", "defaults", "name", "scene_filter")}
-            top = {k: v for k, v in top.items() if k in {f.name for f in fields(SceneFilter)}}
+            top = {k: v for k, v in data.items() if k not in SPLIT_KEYS}
             scene_filter = SceneFilter.from_mapping(top, str(path))
     return Split(name=split_name, data_split=data_split, scene_filter=scene_filter, source=path)
 
@@ -343,7 +378,13 @@ def split_search_paths(name: str, data_root: Path | None, devkit_root: Path | No
 def load_split(
     name_or_path: str | Path, data_root: Path | None = None, devkit_root: Path | None = None
 ) -> Split:
-    """Resolve a split by YAML path or by name (project splits first, then NAVSIM's)."""
+    """Resolve a split by YAML path or by name (project splits first, then NAVSIM's).
+
+    A ``data_root`` that is given but is not a directory is reported as such (before any split look-up).
+    """
+    if data_root is not None and not Path(data_root).is_dir():
+        what = "does not exist" if not Path(data_root).exists() else "is not a directory"
+        raise SplitError(f"data root {data_root} {what} (--data-root or $OPENSCENE_DATA_ROOT)")
     as_path = Path(name_or_path)
     if as_path.suffix in (".yaml", ".yml"):
         if not as_path.is_file():

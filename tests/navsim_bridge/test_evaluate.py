@@ -63,7 +63,7 @@ def test_resume_scores_only_missing_tokens_once(cv_run):
     pd.testing.assert_frame_equal(before.iloc[:-1].sort_values("token").reset_index(drop=True),
                                   pd.DataFrame(first.rows).sort_values("token").reset_index(drop=True)
                                   .astype(before.dtypes.to_dict()), check_exact=False)
-    other = EvalConfig(split="navtest", agent="ego_mlp", data_root=cfg.data_root, out=str(first.out_dir),
+    other = EvalConfig(split="navtest", agent="log_replay", data_root=cfg.data_root, out=str(first.out_dir),
                        progress=False)
     with pytest.raises(EvaluationError, match="holds results of another run"):
         evaluate(other)

@@ -18,6 +18,7 @@ import gzip
 import json
 import os
 import tempfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -82,7 +83,9 @@ def read_log_lines(path: Path) -> dict[str, str]:
         return {json.loads(line)["token"]: line for line in lines}
     except FileNotFoundError:
         raise CacheStoreError(f"cache file {path} does not exist") from None
-    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+    except IsADirectoryError:
+        raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
         raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
 
 
@@ -94,7 +97,9 @@ def read_log(path: Path) -> list[dict[str, Any]]:
             return [json.loads(line) for line in handle if line.strip()]
     except FileNotFoundError:
         raise CacheStoreError(f"cache file {path} does not exist") from None
-    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as err:
+    except IsADirectoryError:
+        raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
 
 
@@ -111,14 +116,27 @@ def iter_cache(cache_dir: Path) -> Iterator[dict[str, Any]]:
         yield from read_log(path)
 
 
-def cached_tokens(cache_dir: Path, log_name: str) -> dict[str, dict[str, Any]]:
-    """Token -> interchange dict of one log's cache file; empty when absent or unreadable."""
+def cached_tokens(cache_dir: Path, log_name: str, strict: bool = False) -> dict[str, dict[str, Any]]:
+    """Token -> interchange dict of one log's cache file; empty when absent, or unreadable unless ``strict``.
+
+    ``strict``: a cache file that exists but cannot be read (corrupt, truncated, a directory, lines that are not
+    scenarios) raises :class:`CacheStoreError` naming it, and so does a ``cache_dir`` that is not a directory.
+    """
+    if strict and Path(cache_dir).exists() and not Path(cache_dir).is_dir():
+        raise CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
     path = log_file(cache_dir, log_name)
     if not path.exists():
         return {}
     try:
-        return {s["token"]: s for s in read_log(path)}
-    except (CacheStoreError, KeyError, TypeError):
+        scenarios = read_log(path)
+        return {s["token"]: s for s in scenarios}
+    except (KeyError, TypeError):
+        if strict:
+            raise CacheStoreError(f"cache file {path} is corrupt (a line is not a scenario with a token)") from None
+        return {}
+    except CacheStoreError:
+        if strict:
+            raise
         return {}
 
 
