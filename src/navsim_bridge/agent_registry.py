@@ -130,8 +130,8 @@ def coerce_argument(agent: str, name: str, value: Any, default: Any) -> Any:
         return float(value)
     if isinstance(value, expected) and (expected is bool or not isinstance(value, bool)):
         return value
-    raise AgentLoadError(f"agent {agent!r}: argument {name}={value!r} must be a {expected.__name__} "
-                         f"(default {default!r}), got a {type(value).__name__}")
+    raise AgentLoadError(f"agent {agent!r}: argument {name}={value!r} must be of type {expected.__name__} "
+                         f"(default {default!r}), got {type(value).__name__}")
 
 
 @dataclass(frozen=True)

@@ -75,6 +75,8 @@ def _run_cache(args: argparse.Namespace) -> int:
     log_dir = paths.log_dir(split.data_split)
     maps_root = paths.require_maps_root()
     out = Path(args.out) if args.out else paths.default_cache_dir(split.name)
+    if out.exists() and not out.is_dir():
+        return _fail(f"--out {out} exists and is not a directory")
     summary = build_split_cache(split, log_dir, maps_root, out, workers=args.workers, tokens=args.tokens,
                                 progress=not args.no_progress)
     print(summary.line())

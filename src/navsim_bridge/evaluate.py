@@ -699,7 +699,8 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
         _write_failures(fail_path, failures)
 
     store = _ResultFiles(csv_path, order, resume.rows, cfg.flush_interval_s, write_side_files=write_side_files)
-    store.add(failed_rows)
+    if failed_rows:
+        store.add(failed_rows)
     skip = done | set(cache_failures)
     tasks = plan_tasks(per_log, skip, chunk=4 * cfg.batch_size)
     make_worker = (spec, split, paths, cache_dir, cfg.batch_size)

@@ -31,8 +31,9 @@ def _agent_arg(text: str) -> tuple[str, Any]:
     try:
         return key, yaml.safe_load(value)
     except yaml.YAMLError as err:
-        reason = " ".join(str(getattr(err, "problem", None) or err).split())
-        raise argparse.ArgumentTypeError(f"{key}: the value {value!r} is not valid YAML ({reason})") from None
+        from .scenes import yaml_error_line
+
+        raise argparse.ArgumentTypeError(f"{key}: the value {value!r} is not valid YAML ({yaml_error_line(err)})") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -317,11 +317,19 @@ def index_scenes(log_dir: Path, scene_filter: SceneFilter) -> list[LogScenes]:
 # Splits
 
 
+def yaml_error_line(err: yaml.YAMLError) -> str:
+    """A PyYAML error in one line: the problem and where (PyYAML's own text spans several lines)."""
+    problem = getattr(err, "problem", None) or getattr(err, "context", None) or str(err)
+    mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return " ".join(f"{problem}{where}".split())
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
-        raise SplitError(f"split file {path} is not valid YAML: {err}") from None
+        raise SplitError(f"split file {path} is not valid YAML: {yaml_error_line(err)}") from None
     if not isinstance(data, dict):
         raise SplitError(f"split file {path} must hold a mapping")
     return data

@@ -16,6 +16,7 @@ cache from disk once.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -67,6 +68,8 @@ def parse_weights(text: str) -> tuple[float, float, float]:
         values = tuple(float(p) for p in parts)
     except ValueError:
         raise ValueError(f"reward weights must be numbers 'EP,TTC,C', got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"reward weights must be finite numbers, got {text!r}")
     if any(v < 0 for v in values) or sum(values) <= 0:
         raise ValueError(f"reward weights must be >= 0 with a positive sum, got {text!r}")
     return values  # type: ignore[return-value]
