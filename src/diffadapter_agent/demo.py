@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -58,6 +59,17 @@ class DemoConfig:
     workers: int = 1  # pdms-eval worker processes
     plots: int = 2  # BEV pictures of the K best and K worst navtest scenes of the trained agent
     progress: Optional[bool] = None
+
+    def __post_init__(self) -> None:  # bad values fail here, not after minutes of world writing and training
+        for name in ("scenes", "train_steps", "batch_size", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.plots < 0:
+            raise ValueError(f"--plots must be >= 0, got {self.plots}")
+        for name in ("lr", "train_minutes"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
 
 
 def _stage(name: str) -> float:
@@ -143,6 +155,8 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
 
     started = time.monotonic()
     out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
     data_root = out / "data"
     t = _stage(f"1/4 synthetic world -> {data_root}")
     write_world_stage(cfg, data_root)
@@ -189,10 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, train_steps=args.train_steps,
-                     train_minutes=args.train_minutes, batch_size=args.batch_size, lr=args.lr, workers=args.workers,
-                     plots=args.plots, progress=False if args.no_progress else None)
     try:
+        cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, train_steps=args.train_steps,
+                         train_minutes=args.train_minutes, batch_size=args.batch_size, lr=args.lr,
+                         workers=args.workers, plots=args.plots, progress=False if args.no_progress else None)
         run_demo(cfg)
     except KeyboardInterrupt:
         print("diffadapter-demo: interrupted; run it again to continue where it stopped", file=sys.stderr)

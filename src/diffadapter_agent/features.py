@@ -51,8 +51,10 @@ class FeatureCache:
         if info_path.exists():
             try:
                 info = json.loads(info_path.read_text())
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 raise FeatureCacheError(f"{info_path} is corrupt; delete the feature cache {self.root}") from None
+            if not isinstance(info, dict):
+                raise FeatureCacheError(f"{info_path} must hold a JSON object; delete the feature cache {self.root}")
             if info.get("fingerprint") != fingerprint:
                 raise FeatureCacheError(
                     f"feature cache {self.root} was built with other feature settings (fingerprint "

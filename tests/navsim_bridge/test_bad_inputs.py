@@ -556,20 +556,16 @@ def test_ray_reachable_address_is_passed_to_ray_init(mini_root, caches, tmp_path
 
 
 class CountingAgent:
-    """Constant velocity that appends one line per scene to $COUNTING_AGENT_LOG (and sleeps $COUNTING_AGENT_SLEEP)."""
+    """Constant velocity (numpy only: subprocesses stay light) that appends one line per scene to
+    $COUNTING_AGENT_LOG and first sleeps $COUNTING_AGENT_SLEEP seconds."""
 
     requires_scene = False
-
-    def __init__(self):
-        from diffadapter_agent.baselines import ConstantVelocityAgent
-
-        self._cv = ConstantVelocityAgent()
 
     def initialize(self):
         pass
 
     def get_sensor_config(self):
-        return self._cv.get_sensor_config()
+        return types.SimpleNamespace()  # no cameras
 
     def compute_trajectories(self, agent_inputs, scenes=None):
         time.sleep(float(os.environ.get("COUNTING_AGENT_SLEEP", "0")))
@@ -577,7 +573,10 @@ class CountingAgent:
             handle.write("x\n" * len(agent_inputs))
             handle.flush()
             os.fsync(handle.fileno())
-        return self._cv.compute_trajectories(agent_inputs)
+        speed = np.array([np.hypot(*np.asarray(a.ego_statuses[-1].ego_velocity)[:2]) for a in agent_inputs])
+        poses = np.zeros((len(agent_inputs), 8, 3))
+        poses[:, :, 0] = speed[:, None] * 0.5 * np.arange(1, 9)[None, :]
+        return poses
 
 
 KILLER = textwrap.dedent("""
