@@ -14,9 +14,11 @@ Outputs in `--out` (default `<exp_root or .>/pdms_eval/<agent>-<split>`):
     run.json           what produced the folder (agent, checkpoint, split); a resume must match it
     bev/*.png          BEV pictures (with --plots / --plot-token)
 
-Resuming: rows are kept in memory and both CSVs are rewritten atomically (temporary file + `os.replace`) every
-few seconds and at the end. A restarted run reads `scores.csv` back and skips every token already in it, so no
-token is lost or scored twice. Failed tokens stay failed (their rows are kept) - delete the folder to retry.
+Resuming: rows are kept in memory and the CSVs are rewritten atomically (temporary file + `os.replace`) every
+few seconds and at the end, the side files (trajectories, failures) before `scores.csv`. A restarted run keeps
+the rows of `scores.csv` that are whole and have their side-file entry (`read_resume_state`) and scores the
+rest, so a kill at any moment loses no finished token and scores none twice. Failed tokens stay failed (their
+rows are kept) - delete the folder to retry.
 
 The agent is imported by name only inside the process that runs it (see `agent_registry`), so this module
 needs neither torch nor the model package.

@@ -72,8 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run per-log tasks on Ray actors: a cluster address, 'auto' (the running cluster) or "
                           "'local' (start Ray here); needs pip install ray")
     run.add_argument("--ray-timeout", type=float, default=60.0, metavar="S",
-                     help="with --ray: seconds to wait for the cluster to answer before giving up with an error "
-                          "(default: %(default)s)")
+                     help="with --ray ADDRESS: seconds to wait for a connection to the head node before giving up "
+                          "with an error ('auto' and 'local' are not probed) (default: %(default)s)")
     run.add_argument("--gpus", help="comma-separated GPU ids for the local workers: worker k gets GPU k mod n "
                                     "(e.g. --workers 8 --gpus 0,1,2,3,4,5,6,7 --device cuda)")
     run.add_argument("--gpus-per-worker", type=float, default=0.0,
