@@ -36,7 +36,7 @@ def test_loader_by_split_name_caps_and_refuses_empty_splits(synth_world, tmp_pat
     capped = SceneLoader.for_split_name("navtrain", paths, max_scenes=3)
     assert capped.tokens == full.tokens[:3]
     empty = tmp_path / "empty.yaml"
-    empty.write_text("name: empty\ndata_split: test\nlog_names: [no_such_log]\n")
+    empty.write_text("name: empty\ndata_split: test\nlog_names: []\n")
     with pytest.raises(SplitError, match="'empty' selects no scenes"):
         SceneLoader.for_split_name(str(empty), paths)
 
