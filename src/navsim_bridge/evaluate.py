@@ -605,7 +605,7 @@ def read_resume_state(out: Path, wanted: set[str]) -> ResumeState:
     other row (torn, NaN metrics, side entry missing) is dropped and scored again; side entries of tokens
     that are not finished are dropped too, so the rewritten files hold each token once.
     """
-    from pdms.csv_io import METRIC_COLUMNS, TrajectoryCSVError
+    from pdms.csv_io import AVERAGE_TOKEN, METRIC_COLUMNS, TrajectoryCSVError
 
     csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
     dropped: list[str] = []
@@ -614,8 +614,9 @@ def read_resume_state(out: Path, wanted: set[str]) -> ResumeState:
         if not csv_path.is_file():
             raise EvaluationError(f"{csv_path} is not a file")
         torn = _strip_torn_line(csv_path)
-        if torn:
-            dropped.append(torn.split(",")[1] if torn.count(",") >= 1 else torn)
+        torn_token = torn.split(",")[1] if torn and torn.count(",") >= 1 else torn
+        if torn_token and torn_token != AVERAGE_TOKEN:
+            dropped.append(torn_token)
         try:
             rows = [r for r in read_results_csv(csv_path) if r["token"] in wanted] if csv_path.stat().st_size else []
         except TrajectoryCSVError as err:

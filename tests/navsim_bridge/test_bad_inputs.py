@@ -153,6 +153,25 @@ def test_cache_missing_log_folder(capsys, mini_root, tmp_path):
     assert "nosuchfolder" in line and "does not exist" in line
 
 
+def test_eval_truncated_log_pickle(capsys, mini_root, caches, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(mini_root, root)
+    log = sorted((root / "navsim_logs" / "mini").glob("*.pkl"))[0]
+    log.write_bytes(log.read_bytes()[:100])
+    line = pdms_eval(capsys, *eval_args(root, caches, tmp_path / "o", "--agent", "cv"))
+    assert f"log {log} is not a readable pickle" in line
+
+
+# ------------------------------------------------------------------------------------------------ maps
+
+
+def test_eval_building_caches_without_maps(capsys, mini_root, tmp_path):
+    (tmp_path / "maps").mkdir()
+    line = pdms_eval(capsys, *eval_args(mini_root, tmp_path / "caches", tmp_path / "o", "--agent", "cv",
+                                        "--maps-root", tmp_path / "maps"))
+    assert "nuplan-maps-v1.0.json" in line
+
+
 # ------------------------------------------------------------------------------------------------ split YAML
 
 
