@@ -348,7 +348,8 @@ class ObjectTable:
         num_rows = len(obs.tokens)
         coords = box_coords(obs.poses[:, :2], obs.poses[:, 2], obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0)
         ring = closed_ring(coords.reshape(num_rows, 5, 2))
-        polygons = shapely.polygons(ring) if num_rows else np.empty(0, dtype=object)
+        exact = obs.polygons is not None and num_rows > 0  # NAVSIM caches carry the footprints themselves
+        polygons = obs.polygons if exact else shapely.polygons(ring) if num_rows else np.empty(0, dtype=object)
         uid_of: dict[str, int] = {}
         first_rows: list[int] = []
         uid = np.empty(num_rows, dtype=np.int64)
@@ -367,7 +368,8 @@ class ObjectTable:
         frame_rows[obs.frame[order], slot] = order
         return cls(
             polygons=polygons,
-            bounds=np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0)),
+            bounds=(np.ascontiguousarray(shapely.bounds(polygons).T) if exact else
+                    np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0))),
             boxes=np.stack([obs.poses[:, 0], obs.poses[:, 1], np.cos(obs.poses[:, 2]), np.sin(obs.poses[:, 2]),
                             obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0]).reshape(6, num_rows),
             uid=uid,

@@ -28,10 +28,12 @@ from .config import OBJECT_TYPES
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import MapIndex, ObjectTable
+    from .scene_v2 import SceneV2
 
 FORMAT = "navsim-pdm-scenario"
 FORMAT_VERSION = 1
-NUM_FRAMES = 51  # observation frames at 0.1 s in the interchange format
+FORMAT_VERSION_V2 = 2  # version 1 plus the ``v2`` object (NAVSIM v2 / EPDMS inputs, docs/scenario-format.md)
+NUM_FRAMES = 51  # observation frames at 0.1 s in the interchange format (version 1)
 CANDIDATE_POSES = 8
 CANDIDATE_INTERVAL_S = 0.5
 
@@ -100,11 +102,14 @@ class Observation:
     velocities: np.ndarray  # (K, 2) vx, vy [m/s] global (0 for static objects)
     interval_s: float = 0.1
     collided_track_ids: tuple[str, ...] = ()
+    polygons: np.ndarray | None = None  # (K,) exact footprints (NAVSIM caches); None: boxes from poses / sizes
 
     def __post_init__(self) -> None:
         num = len(self.tokens)
         shapes = {"frame": (self.frame.shape, (num,)), "poses": (self.poses.shape, (num, 3)),
                   "sizes": (self.sizes.shape, (num, 3)), "velocities": (self.velocities.shape, (num, 2))}
+        if self.polygons is not None:
+            shapes["polygons"] = (self.polygons.shape, (num,))
         for name, (got, want) in shapes.items():
             if got != want:
                 raise ScenarioError(f"Observation: {name} has shape {got}, expected {want}")
@@ -195,6 +200,7 @@ class Scene:
     reference_interval_s: float = 0.1
     red_lights: tuple[tuple[str, ...], ...] | None = None  # informational, unused by v1.1 scoring
     meta: dict | None = None  # provenance, never read by the scorer
+    v2: "SceneV2 | None" = None  # NAVSIM v2 (EPDMS) inputs; None for a v1.1 scene (see pdms.scene_v2)
 
     def __getstate__(self) -> dict:
         cached = {"map_index", "centerline_string", "initial_state", "reference_steps"}
@@ -354,14 +360,14 @@ def _map_from_list(raw_map: Any, token: str) -> tuple[MapObject, ...]:
     return tuple(objects)
 
 
-def _observation_from_dict(obs: Any, token: str) -> Observation:
+def _observation_from_dict(obs: Any, token: str, num_frames: int = NUM_FRAMES) -> Observation:
     interval = _number(_field(obs, "interval_s", "observation", token), "observation.interval_s", token)
     if abs(interval - 0.1) > 1e-9:
         raise ScenarioError(f"scenario {token}: observation.interval_s must be 0.1, got {interval}")
     frames = _field(obs, "frames", "observation", token)
-    if not isinstance(frames, list) or len(frames) != NUM_FRAMES:
+    if not isinstance(frames, list) or len(frames) != num_frames:
         got = len(frames) if isinstance(frames, list) else type(frames).__name__
-        raise ScenarioError(f"scenario {token}: observation.frames must have {NUM_FRAMES} entries, got {got}")
+        raise ScenarioError(f"scenario {token}: observation.frames must have {num_frames} entries, got {got}")
     return Observation.from_frames(frames, "observation", token, interval_s=0.1)
 
 
@@ -375,8 +381,14 @@ def scene_from_dict(d: dict) -> Scene:
     fmt = d.get("format", FORMAT)
     if fmt != FORMAT:
         raise ScenarioError(f"scenario {token}: format is {fmt!r}, expected {FORMAT!r}")
-    if d.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+    version = d.get("format_version", FORMAT_VERSION)
+    if version not in (FORMAT_VERSION, FORMAT_VERSION_V2) or isinstance(version, bool):
         raise ScenarioError(f"scenario {token}: format_version {d.get('format_version')!r} is not supported")
+    v2 = None
+    if version == FORMAT_VERSION_V2:
+        from .scene_v2 import V2_NUM_FRAMES, scene_v2_from_dict
+
+        v2 = scene_v2_from_dict(_field(d, "v2", "", token), token)
 
     ref = _field(d, "pdm_reference", "", token)
     ref_interval = _number(_field(ref, "interval_s", "pdm_reference", token), "pdm_reference.interval_s", token)
@@ -397,10 +409,12 @@ def scene_from_dict(d: dict) -> Scene:
         centerline=_matrix(_field(d, "centerline", "", token), 3, "centerline", token, min_length=2),
         route_lane_ids=tuple(route),
         map_objects=_map_from_list(_field(d, "map", "", token), token),
-        observation=_observation_from_dict(_field(d, "observation", "", token), token),
+        observation=_observation_from_dict(_field(d, "observation", "", token), token,
+                                           NUM_FRAMES if v2 is None else V2_NUM_FRAMES),
         reference_interval_s=ref_interval,
         red_lights=None if red is None else tuple(tuple(str(x) for x in f) for f in red),
         meta=d.get("meta") if isinstance(d.get("meta"), dict) else None,
+        v2=v2,
     )
 
 
@@ -430,7 +444,8 @@ def _polygon_dict(m: MapObject) -> dict:
 def scene_to_dict(scene: Scene, candidate: np.ndarray | None = None) -> dict:
     """Interchange object of a scene (plus ``candidate`` when given)."""
     e = scene.ego
-    d: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "token": scene.token}
+    version = FORMAT_VERSION if scene.v2 is None else FORMAT_VERSION_V2
+    d: dict[str, Any] = {"format": FORMAT, "format_version": version, "token": scene.token}
     if scene.meta is not None:
         d["meta"] = scene.meta
     d["ego"] = {
@@ -451,6 +466,10 @@ def scene_to_dict(scene: Scene, candidate: np.ndarray | None = None) -> dict:
     d["observation"] = {"interval_s": float(scene.observation.interval_s), "frames": scene.observation.to_frames()}
     if scene.red_lights is not None:
         d["red_lights"] = [list(f) for f in scene.red_lights]
+    if scene.v2 is not None:
+        from .scene_v2 import scene_v2_to_dict
+
+        d["v2"] = scene_v2_to_dict(scene.v2)
     if candidate is not None:
         poses = _as_candidate(np.asarray(candidate, dtype=float).tolist(), scene.token)
         d["candidate"] = {"interval_s": CANDIDATE_INTERVAL_S, "poses": poses.tolist()}
@@ -500,7 +519,18 @@ def _iter_dicts(file: Path) -> Iterator[tuple[str, dict]]:
 
 
 def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -> Iterator[Scenario]:
-    """Scenarios of a .json (object or list) / .jsonl / .jsonl.gz file or a directory of them, in order."""
+    """Scenarios of a .json (object or list) / .jsonl / .jsonl.gz file or a directory of them, in order.
+
+    A folder written by NAVSIM's ``run_metric_caching.py`` (``metadata/*.csv``) is read by
+    :mod:`pdms.navsim_cache` instead (its scenes have no stored candidate).
+    """
+    from .navsim_cache import is_metric_cache_dir, iter_metric_cache
+
+    if is_metric_cache_dir(path):
+        if require_candidate:
+            raise ScenarioError(f"{path}: a NAVSIM metric-cache folder stores no candidates (give trajectories)")
+        yield from iter_metric_cache(path)
+        return
     for file in _scenario_files(path):
         for where, item in _iter_dicts(file):
             try:
