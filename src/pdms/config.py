@@ -5,8 +5,10 @@ Three groups of numbers live here:
 * :data:`PACIFICA` — the ego vehicle (nuPlan's Chrysler Pacifica); not configurable, as in NAVSIM.
 * :class:`TrackerConfig` / :class:`BicycleConfig` — the LQR tracker and kinematic bicycle model that
   turn a proposal into simulated states.
-* :class:`PDMSConfig` — metric thresholds and aggregation weights. An RL reward may, for instance, use
+* :class:`PDMSConfig` — metric thresholds and aggregation weights (v1.1). An RL reward may, for instance, use
   ``PDMSConfig(progress_weight=10.0)``.
+* :class:`EPDMSConfig` — the same for NAVSIM v2.2's extended score (EPDMS), with
+  :class:`ExtendedComfortBounds`.
 
 All defaults reproduce NAVSIM v1.1 (``PDMScorerConfig``, ``BatchLQRTracker``,
 ``BatchKinematicBicycleModel``, ``pdm_comfort_metrics``).
@@ -145,3 +147,78 @@ OBJECT_TYPES = AGENT_TYPES | STATIC_TYPES
 DRIVABLE_TYPES = frozenset({"ROADBLOCK", "INTERSECTION", "DRIVABLE_AREA", "CARPARK_AREA"})
 LANE_TYPES = frozenset({"LANE", "LANE_CONNECTOR"})
 RED_LIGHT_MARKER = "red_light"  # NAVSIM skips every observation token containing this substring
+
+
+@dataclass(frozen=True)
+class ExtendedComfortBounds:
+    """Two-frame extended comfort (NAVSIM v2.2 ``ego_is_two_frame_extended_comfort``): RMS of the difference
+    between two consecutive plans' filtered signals, each bound inclusive."""
+
+    max_rms_acceleration: float = 0.7  # [m/s^2]
+    max_rms_jerk: float = 0.5  # [m/s^3]
+    max_rms_yaw_rate: float = 0.1  # [rad/s]
+    max_rms_yaw_accel: float = 0.1  # [rad/s^2]
+
+
+@dataclass(frozen=True)
+class EPDMSConfig:
+    """The extended PDM score of NAVSIM v2.2 (``PDMScorerConfig`` of v2.2, one-stage aggregation).
+
+    Multipliers NC, DAC, DDC, TLC; weighted average of EP, TTC, LK, HC and EC with the weights below (EC's
+    weight is dropped for a token without a predecessor). Field names shared with :class:`PDMSConfig` mean
+    the same and have the same defaults.
+    """
+
+    # weights of the weighted average
+    progress_weight: float = 5.0
+    ttc_weight: float = 5.0
+    lane_keeping_weight: float = 2.0
+    history_comfort_weight: float = 2.0
+    two_frame_extended_comfort_weight: float = 2.0
+
+    # driving-direction compliance (a multiplier in v2; steps with the box centre in an intersection count 0)
+    driving_direction_horizon: float = 1.0  # [s]
+    driving_direction_compliance_threshold: float = 2.0  # [m]
+    driving_direction_violation_threshold: float = 6.0  # [m]
+
+    # collisions and time to collision (as v1.1; TTC only for steps 0 ... 40 - max(ttc_future_steps))
+    collision_stopped_speed_threshold: float = 5e-2  # [m/s]
+    stopped_speed_threshold: float = 5e-3  # [m/s]
+    static_collision_score: float = 0.5
+    ttc_future_steps: tuple[int, ...] = (0, 3, 6, 9)  # [steps of 0.1 s] (future_collision_horizon_window 1 s)
+    ahead_angle_deg: float = 30.0  # [deg]
+    behind_angle_deg: float = 150.0  # [deg]
+
+    # progress: EP = clip(raw / M, 0, 1) with M = max(raw * multipliers) if M > threshold, else 1
+    progress_distance_threshold: float = 5.0  # [m]
+
+    # lane keeping
+    lane_keeping_deviation_limit: float = 0.5  # [m] box centre to route centerline
+    lane_keeping_horizon_window: float = 2.0  # [s] consecutive time above the limit that fails LK
+
+    # human-penalty filter: a metric the logged human scores exactly 0 on is set to 1 for the candidate
+    human_penalty_filter: bool = True
+
+    comfort: ComfortBounds = ComfortBounds()  # history comfort (v2.2 filters, see pdms.metrics.comfort)
+    extended_comfort: ExtendedComfortBounds = ExtendedComfortBounds()
+    extended_comfort_max_gap_s: float = 0.55  # [s] tokens of one log this close in start time are paired
+
+    # simulation
+    num_poses: int = 40
+    interval_s: float = 0.1  # [s]
+    tracker: TrackerConfig = TrackerConfig()
+    bicycle: BicycleConfig = BicycleConfig()
+
+    def __post_init__(self) -> None:
+        weights = (self.progress_weight, self.ttc_weight, self.lane_keeping_weight, self.history_comfort_weight,
+                   self.two_frame_extended_comfort_weight)
+        if any(w < 0 for w in weights) or sum(weights[:4]) <= 0:
+            raise ValueError(f"EPDMSConfig: weights must be >= 0 with a positive sum without EC, got {weights}")
+        if self.num_poses != 40 or abs(self.interval_s - 0.1) > 1e-12:
+            raise ValueError("EPDMSConfig: only the v2.2 sampling (40 steps of 0.1 s) is supported")
+
+    @property
+    def weights(self) -> np.ndarray:
+        """(5,) weights in NAVSIM's ``WeightedMetricIndex`` order: EP, TTC, LK, HC, EC."""
+        return np.array([self.progress_weight, self.ttc_weight, self.lane_keeping_weight,
+                         self.history_comfort_weight, self.two_frame_extended_comfort_weight], dtype=np.float64)

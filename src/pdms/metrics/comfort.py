@@ -78,3 +78,87 @@ def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), i
         ],
         axis=-1,
     )
+
+
+# ------------------------------------------------------------------------------------------ NAVSIM v2.2
+#
+# v2.2 changes the filters (``pdm_comfort_metrics`` of v2.2), bounds unchanged:
+#
+# | term | signal | filter |
+# |---|---|---|
+# | lon. / lat. acceleration | box-centre AX / AY (AX + d w^2 + d alpha, AY; d = rear axle -> centre) | window 8, order 2 |
+# | jerk magnitude | hypot(AX, AY) at the rear axle | window 8 order 2, then derivative window 15 order 2 |
+# | lon. jerk | box-centre AX | window 8 order 2, then derivative window 15 order 2 |
+# | yaw acceleration / rate | unwrapped heading | as v1.1 (window 5; order 3 / 2) |
+#
+# Windows are capped at the number of steps. Two-frame extended comfort compares two plans with the
+# signals acceleration = hypot(AX, AY) (window 8), its derivative (window 15), yaw rate (1st derivative,
+# window 5, order 2) and yaw acceleration (2nd derivative, window 5, order **2**).
+
+
+def _center_ax(states: np.ndarray) -> np.ndarray:
+    from ..config import PACIFICA
+
+    d = PACIFICA.rear_axle_to_center
+    return states[..., 5] + d * states[..., 9] ** 2 + d * states[..., 10]
+
+
+def _delta(num_t: int, interval_s: float) -> float:
+    return float(np.diff(np.arange(num_t).astype(np.float64) * interval_s).mean())
+
+
+def comfort_values_v2(states: np.ndarray, interval_s: float = 0.1) -> dict[str, np.ndarray]:
+    """The six v2.2 filtered signals (P, T) of states (P, T, 11)."""
+    num_t = states.shape[1]
+    delta = _delta(num_t, interval_s)
+    ax_c = _center_ax(states)
+    heading = _phase_unwrap(states[..., 2])
+    return {
+        "lon_acceleration": _filter(ax_c, 8, 2),
+        "lat_acceleration": _filter(states[..., 6], 8, 2),
+        "jerk": _filter(_filter(np.hypot(states[..., 5], states[..., 6]), 8, 2), 15, 2, deriv=1, delta=delta),
+        "lon_jerk": _filter(_filter(ax_c, 8, 2), 15, 2, deriv=1, delta=delta),
+        "yaw_acceleration": _filter(heading, 5, 3, deriv=2, delta=delta),
+        "yaw_rate": _filter(heading, 5, 2, deriv=1, delta=delta),
+    }
+
+
+def comfort_terms_v2(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(),
+                     interval_s: float = 0.1) -> np.ndarray:
+    """(P, 6) bool, v2.2 filters: lon. acc, lat. acc, jerk, lon. jerk, yaw acc, yaw rate within bounds."""
+    return _within_bounds(comfort_values_v2(states, interval_s), bounds)
+
+
+def _within_bounds(v: dict[str, np.ndarray], bounds: ComfortBounds) -> np.ndarray:
+    def within(x: np.ndarray, low: float, high: float) -> np.ndarray:
+        return ((x > low) & (x < high)).all(axis=-1)
+
+    return np.stack(
+        [
+            within(v["lon_acceleration"], bounds.min_lon_accel, bounds.max_lon_accel),
+            within(v["lat_acceleration"], -bounds.max_abs_lat_accel, bounds.max_abs_lat_accel),
+            within(v["jerk"], -bounds.max_abs_mag_jerk, bounds.max_abs_mag_jerk),
+            within(v["lon_jerk"], -bounds.max_abs_lon_jerk, bounds.max_abs_lon_jerk),
+            within(v["yaw_acceleration"], -bounds.max_abs_yaw_accel, bounds.max_abs_yaw_accel),
+            within(v["yaw_rate"], -bounds.max_abs_yaw_rate, bounds.max_abs_yaw_rate),
+        ],
+        axis=-1,
+    )
+
+
+EXTENDED_COMFORT_TERMS = ("acceleration", "jerk", "yaw_rate", "yaw_accel")
+
+
+def extended_comfort_rms(current: np.ndarray, previous: np.ndarray, interval_s: float = 0.1) -> np.ndarray:
+    """(P, 4) RMS over time of the difference of the two-frame features of states (P, T, 11) each."""
+    num_t = current.shape[1]
+    delta = _delta(num_t, interval_s)
+
+    def features(states: np.ndarray) -> list[np.ndarray]:
+        acc = _filter(np.hypot(states[..., 5], states[..., 6]), 8, 2)
+        heading = _phase_unwrap(states[..., 2])
+        return [acc, _filter(acc, 15, 2, deriv=1, delta=delta), _filter(heading, 5, 2, deriv=1, delta=delta),
+                _filter(heading, 5, 2, deriv=2, delta=delta)]
+
+    diffs = [a - b for a, b in zip(features(current), features(previous))]
+    return np.stack([np.sqrt(np.mean(d**2, axis=1)) for d in diffs], axis=-1)
