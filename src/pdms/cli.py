@@ -157,23 +157,25 @@ def plan_run(scenes: Sequence[tuple[str, Any]], trajectories: TrajectorySet | No
     return Plan(order, items, invalid, problems)
 
 
-def build_config(args: argparse.Namespace) -> Any:
-    """PDMSConfig with the command-line overrides, or None for the scorer's defaults."""
+def build_config(args: argparse.Namespace, config_cls: Any = None) -> Any:
+    """PDMSConfig (or ``config_cls``, e.g. EPDMSConfig) with the command-line overrides, or None for defaults."""
     overrides = dict(_parse_set(s) for s in args.set)
     if args.ep_weight is not None:
         overrides["progress_weight"] = str(args.ep_weight)
     if not overrides:
         return None
-    from pdms.config import PDMSConfig
+    if config_cls is None:
+        from pdms.config import PDMSConfig as config_cls
 
-    defaults = PDMSConfig()
-    scalars = {f.name: type(getattr(defaults, f.name)) for f in dataclasses.fields(PDMSConfig)
-               if isinstance(getattr(defaults, f.name), (int, float))}
+    defaults = config_cls()
+    scalars = {f.name: type(getattr(defaults, f.name)) for f in dataclasses.fields(config_cls)
+               if isinstance(getattr(defaults, f.name), (int, float)) and not isinstance(getattr(defaults, f.name), bool)}
     typed: dict[str, Any] = {}
     for name, text in overrides.items():
         name = CONFIG_ALIASES.get(name, name)
         if name not in scalars:
-            raise CLIError(f"--set {name}: not a numeric PDMSConfig field; known: {', '.join(sorted(scalars))}")
+            raise CLIError(f"--set {name}: not a numeric {config_cls.__name__} field; "
+                           f"known: {', '.join(sorted(scalars))}")
         try:
             value = float(text) if scalars[name] is float else int(text)
         except ValueError as exc:
@@ -258,7 +260,10 @@ An unnamed leading index column (pandas to_csv) is ignored; .csv.gz is accepted.
 
 output: OUT is NAVSIM v1.1's result CSV (index column; token, valid, no_at_fault_collisions,
 drivable_area_compliance, ego_progress, time_to_collision_within_bound, comfort,
-driving_direction_compliance, score; last row 'average'). Scenes that could not be scored are
+driving_direction_compliance, score; last row 'average'). With --metric epdms it is NAVSIM v2's one-stage
+CSV (token, valid, no_at_fault_collisions, drivable_area_compliance, driving_direction_compliance,
+traffic_light_compliance, ego_progress, time_to_collision_within_bound, lane_keeping, history_comfort,
+two_frame_extended_comfort, score; last row 'average_all_frames'). Scenes that could not be scored are
 valid=False rows with empty metrics; every problem is listed in a report next to OUT (results.csv ->
 results.problems.csv), and OUT.run (results.csv.run) records the inputs so that an interrupted run can be
 resumed.
@@ -267,6 +272,7 @@ examples:
   pdms-score golden/scenarios.jsonl.gz --out golden_scores.csv
   pdms-score caches/ --trajectories my_agent.csv --out my_agent_scores.csv --workers 8
   pdms-score caches/ --trajectories my_agent.csv --out reward_scores.csv --no-resume --ep-weight 10
+  pdms-score navsim_exp/metric_cache/ --trajectories my_agent.csv --metric epdms --out epdms.csv
   python -m pdms scenes.jsonl --trajectories traj.csv --strict
 """
 
@@ -274,10 +280,16 @@ examples:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pdms-score", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
-        description="Score 8-pose trajectories with the NAVSIM v1.1 PDM score (no nuplan needed).")
+        description="Score 8-pose trajectories with the NAVSIM v1.1 PDM score or the NAVSIM v2.2 extended score "
+                    "(EPDMS), on interchange files or NAVSIM's own metric-cache folders (no nuplan needed).")
     parser.add_argument("scenes", nargs="+", metavar="SCENES",
                         help="scene files or directories: anything the scene loader accepts (by default "
-                             "pdms.load_scenarios: .json, .jsonl, .jsonl.gz interchange files and folders of them)")
+                             "pdms.load_scenarios: .json, .jsonl, .jsonl.gz interchange files and folders of them, "
+                             "and folders written by NAVSIM's run_metric_caching.py, v1.1 or v2.2)")
+    parser.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
+                        help="pdms: NAVSIM v1.1 PDM score (default); epdms: NAVSIM v2.2 extended score with "
+                             "NAVSIM v2's one-stage CSV (needs v2 scenes: a v2.2 metric cache or format_version 2 "
+                             "files; scored in one process, written at the end, no resume)")
     parser.add_argument("--trajectories", "-t", metavar="FILE.csv",
                         help="trajectory CSV (long or wide form, see below); without it, the candidate stored "
                              "in each scenario is scored")
@@ -317,6 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.metric == "epdms":
+        from pdms.epdms_cli import run_epdms
+
+        return run_epdms(args)
     out = Path(args.out)
     report = problems_path(out)
     if args.workers < 0:
