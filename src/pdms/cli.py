@@ -280,7 +280,7 @@ examples:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pdms-score", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
-        description="Score 8-pose trajectories with the NAVSIM v1.1 PDM score or the NAVSIM v2.2 extended score "
+        description="Score 8-pose trajectories with the NAVSIM v1.1 PDM score or NAVSIM v2.2's extended score\n"
                     "(EPDMS), on interchange files or NAVSIM's own metric-cache folders (no nuplan needed).")
     parser.add_argument("scenes", nargs="+", metavar="SCENES",
                         help="scene files or directories: anything the scene loader accepts (by default "
