@@ -210,12 +210,18 @@ def _center_in_layer(scene: Scene, points: np.ndarray, layer_mask: np.ndarray) -
 
 
 def proposal_metrics_v2(scene: Scene, states: np.ndarray, config: EPDMSConfig = EPDMSConfig(),
-                        history: np.ndarray | None = None) -> EPDMSProposalMetrics:
-    """All per-scene v2.2 metrics of simulated states (P, 41, 11); ``history`` (H, 11) pads HC."""
-    if scene.v2 is None:
+                        history: np.ndarray | None = None, observation: Observation | None = None,
+                        red_lights: Sequence | None = None) -> EPDMSProposalMetrics:
+    """All per-scene v2.2 metrics of simulated states (P, 41, 11); ``history`` (H, 11) pads HC.
+
+    By default the traffic is the scene's log replay and the red lights are ``scene.v2.red_lights``; PDM-Closed
+    passes its own forecast ``observation`` and the red lights of that forecast (per step (token, polygon)).
+    """
+    if scene.v2 is None and (observation is None or red_lights is None):
         raise ScenarioError(f"scene {scene.token}: EPDMS needs a NAVSIM v2 scene (a v2.2 metric cache or an "
                             "interchange file of format_version 2); this is a v1.1 scene")
-    observation = log_replay_observation(scene)
+    observation = log_replay_observation(scene) if observation is None else observation
+    red_lights = scene.v2.red_lights if red_lights is None else red_lights
     table = observation.table
     num_p, num_t = states.shape[:2]
     if observation.num_frames < num_t:
@@ -242,7 +248,7 @@ def proposal_metrics_v2(scene: Scene, states: np.ndarray, config: EPDMSConfig = 
         nc=nc,
         dac=drivable_area_compliance(areas),
         ddc=driving_direction_compliance(coords, direction_areas, config),
-        tlc=traffic_light_compliance(coords, scene.v2.red_lights),
+        tlc=traffic_light_compliance(coords, red_lights),
         ttc=ttc,
         lk=lane_keeping(coords, scene.centerline_string, centre_in_intersection,
                         config.lane_keeping_deviation_limit, config.lane_keeping_horizon_window, config.interval_s),
@@ -263,10 +269,12 @@ def normalised_progress(raw: np.ndarray, multiplier: np.ndarray, threshold: floa
     return np.ones(len(raw))
 
 
-def score_proposals_epdms(scene: Scene, states: np.ndarray, config: EPDMSConfig = EPDMSConfig()) -> np.ndarray:
-    """The v2.2 scorer's own score (P,) of simulated proposals normalised together, EC left out (what
-    PDM-Closed uses to pick its proposal in NAVSIM v2; no history, so HC = 1)."""
-    m = proposal_metrics_v2(scene, np.asarray(states, dtype=np.float64), config)
+def score_proposals_epdms(scene: Scene, states: np.ndarray, config: EPDMSConfig = EPDMSConfig(),
+                          observation: Observation | None = None, red_lights: Sequence | None = None) -> np.ndarray:
+    """The v2.2 scorer's own score (P,) of simulated proposals normalised together, EC left out: what
+    PDM-Closed uses to pick its proposal in NAVSIM v2 (no history, so HC = 1), with its forecast as
+    ``observation`` (collided tracks in ``collided_track_ids``) and the forecast's red lights per step."""
+    m = proposal_metrics_v2(scene, np.asarray(states, dtype=np.float64), config, None, observation, red_lights)
     ep = normalised_progress(m.progress_raw, m.multiplier, config.progress_distance_threshold)
     w = config.weights
     return m.multiplier * ((ep * w[0] + m.ttc * w[1] + m.lk * w[2] + m.hc * w[3]) / w[:4].sum())

@@ -47,6 +47,7 @@ class CacheConfig:
     pdm_closed: PDMClosedConfig = PDMClosedConfig()
     include_red_lights: bool = True  # informational field, not read by v1.1 scoring
     include_candidate: bool = True  # log replay as the default candidate
+    reference_metric: str = "pdms"  # PDM-Closed's proposal scorer: "pdms" (NAVSIM v1.1) or "epdms" (v2.2)
 
 
 def ego_dict(frame: dict[str, Any]) -> dict[str, Any]:
@@ -111,7 +112,8 @@ def build_scene_cache(window: SceneWindow, road: RoadMap, config: CacheConfig = 
     base_scene = pdms.scene_from_dict(scoring_base)
     forecast = build_forecast(frame_objects_global(frame), rear_axle, red_light_geometries(road, frame, lanes),
                               config.pdm_closed)
-    closed = run_pdm_closed(centerline, start.speed_limit_mps, forecast, ego, base_scene, config.pdm_closed)
+    closed = run_pdm_closed(centerline, start.speed_limit_mps, forecast, ego, base_scene, config.pdm_closed,
+                            metric=config.reference_metric)
 
     scenario: dict[str, Any] = {
         "format": FORMAT,

@@ -374,11 +374,14 @@ def run_pdm_closed(
     base_scene: Any,
     config: PDMClosedConfig = PDMClosedConfig(),
     pdms_config: Any = None,
+    metric: str = "pdms",
 ) -> PDMClosedResult:
     """Generate, simulate, score and extend the proposals.
 
     ``ego``: interchange ego dict. ``base_scene``: a ``pdms.Scene`` with the cache's ego, centerline, route
-    lanes and drivable map (its observation is replaced by the forecast here).
+    lanes and drivable map (its observation is replaced by the forecast here). ``metric``: ``"pdms"`` selects
+    the proposal with the v1.1 scorer (NAVSIM v1.1 caches), ``"epdms"`` with the v2.2 scorer (NAVSIM v2.2
+    caches: TLC and DDC multipliers, LK, unmasked EP; the forecast's red lights count for TLC).
     """
     import pdms
 
@@ -388,9 +391,20 @@ def run_pdm_closed(
     proposals = generator.generate()
     state0 = initial_state(rear_axle, ego["velocity"], ego["acceleration"])
     simulated = pdms.simulate(state0, proposals)
-    scene = base_scene.with_observation(forecast_observation(forecast))
-    result = pdms.score_proposals(scene, simulated) if pdms_config is None else \
-        pdms.score_proposals(scene, simulated, pdms_config)
-    scores = np.asarray(getattr(result, "score", result), dtype=np.float64)
+    if metric == "epdms":
+        from pdms.epdms import score_proposals_epdms
+
+        red = [(forecast.tokens[k], forecast.maps[0][k]) for k in range(len(forecast.tokens))
+               if forecast.is_red_light(k)]  # the same red lights in every forecast map
+        steps = config.proposal_steps + 1
+        scores = score_proposals_epdms(base_scene, simulated, *(() if pdms_config is None else (pdms_config,)),
+                                       observation=forecast_observation(forecast), red_lights=[red] * steps)
+    elif metric == "pdms":
+        scene = base_scene.with_observation(forecast_observation(forecast))
+        result = pdms.score_proposals(scene, simulated) if pdms_config is None else \
+            pdms.score_proposals(scene, simulated, pdms_config)
+        scores = np.asarray(getattr(result, "score", result), dtype=np.float64)
+    else:
+        raise ValueError(f"run_pdm_closed: metric must be 'pdms' or 'epdms', got {metric!r}")
     best = int(np.argmax(scores))
     return PDMClosedResult(poses=generator.extend(best), best=best, scores=scores)
