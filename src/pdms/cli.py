@@ -168,8 +168,8 @@ def build_config(args: argparse.Namespace, config_cls: Any = None) -> Any:
         from pdms.config import PDMSConfig as config_cls
 
     defaults = config_cls()
-    scalars = {f.name: type(getattr(defaults, f.name)) for f in dataclasses.fields(config_cls)
-               if isinstance(getattr(defaults, f.name), (int, float)) and not isinstance(getattr(defaults, f.name), bool)}
+    values = {f.name: getattr(defaults, f.name) for f in dataclasses.fields(config_cls)}
+    scalars = {name: type(v) for name, v in values.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     typed: dict[str, Any] = {}
     for name, text in overrides.items():
         name = CONFIG_ALIASES.get(name, name)

@@ -86,7 +86,7 @@ def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), i
 #
 # | term | signal | filter |
 # |---|---|---|
-# | lon. / lat. acceleration | box-centre AX / AY (AX + d w^2 + d alpha, AY; d = rear axle -> centre) | window 8, order 2 |
+# | lon. / lat. acceleration | box-centre AX / AY (AX + d w^2 + d alpha, AY; d: rear axle -> centre) | 8, order 2 |
 # | jerk magnitude | hypot(AX, AY) at the rear axle | window 8 order 2, then derivative window 15 order 2 |
 # | lon. jerk | box-centre AX | window 8 order 2, then derivative window 15 order 2 |
 # | yaw acceleration / rate | unwrapped heading | as v1.1 (window 5; order 3 / 2) |
