@@ -346,6 +346,10 @@ def run(args: argparse.Namespace) -> int:
     trajectories = read_trajectories(args.trajectories) if args.trajectories else None
     scenes = load_scenes(args.scenes, load_loader(args.loader))
     plan = plan_run(scenes, trajectories)
+    v2 = [token for token, scenario in scenes if getattr(getattr(scenario, "scene", scenario), "v2", None) is not None]
+    if v2:
+        raise CLIError(f"{len(v2)} scene(s) are NAVSIM v2 scenes (e.g. {v2[0]}, a v2.2 metric cache or "
+                       "format_version 2): score them with --metric epdms")
 
     stamp = fingerprint(args.scenes, plan.order, args.trajectories, config, args.loader)
     existing = []

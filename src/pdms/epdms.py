@@ -209,6 +209,12 @@ def _center_in_layer(scene: Scene, points: np.ndarray, layer_mask: np.ndarray) -
     return index.contains(points)[:, layer_mask].any(axis=1)
 
 
+def _require_v2(scene: Scene) -> None:
+    if scene.v2 is None:
+        raise ScenarioError(f"scene {scene.token}: EPDMS needs a NAVSIM v2 scene (a v2.2 metric cache or an "
+                            "interchange file of format_version 2); this is a v1.1 scene")
+
+
 def proposal_metrics_v2(scene: Scene, states: np.ndarray, config: EPDMSConfig = EPDMSConfig(),
                         history: np.ndarray | None = None, observation: Observation | None = None,
                         red_lights: Sequence | None = None) -> EPDMSProposalMetrics:
@@ -217,9 +223,8 @@ def proposal_metrics_v2(scene: Scene, states: np.ndarray, config: EPDMSConfig = 
     By default the traffic is the scene's log replay and the red lights are ``scene.v2.red_lights``; PDM-Closed
     passes its own forecast ``observation`` and the red lights of that forecast (per step (token, polygon)).
     """
-    if scene.v2 is None and (observation is None or red_lights is None):
-        raise ScenarioError(f"scene {scene.token}: EPDMS needs a NAVSIM v2 scene (a v2.2 metric cache or an "
-                            "interchange file of format_version 2); this is a v1.1 scene")
+    if observation is None or red_lights is None:
+        _require_v2(scene)
     observation = log_replay_observation(scene) if observation is None else observation
     red_lights = scene.v2.red_lights if red_lights is None else red_lights
     table = observation.table
@@ -291,9 +296,8 @@ def _values(m: EPDMSProposalMetrics, sel, ep: np.ndarray) -> dict[str, np.ndarra
 def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDMSConfig()) -> EPDMSResult:
     """EPDMS of G candidates (G, 8, 3) (or one (8, 3)) against one v2 scene; EC stays NaN (see module doc)."""
     cand = _check_candidates(scene.token, candidates)
+    _require_v2(scene)
     v2 = scene.v2
-    if v2 is None:
-        proposal_metrics_v2(scene, np.zeros((1, 41, 11)), config)  # raises the v1.1-scene error
     filtered = config.human_penalty_filter and v2.frame_type == "original" and v2.human_trajectory is not None
     poses = _proposal_poses(scene, cand)  # (G + 1, 41, 3)
     if filtered:

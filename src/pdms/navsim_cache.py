@@ -525,8 +525,10 @@ def load_scene(path: "os.PathLike | str", token: str | None = None, log_name: st
     cache = load_metric_cache(p)
     try:
         return metric_cache_to_scene(cache, token or p.parent.name, log_name or p.parent.parent.parent.name)
-    except (MetricCacheError, ValueError) as exc:
+    except ValueError as exc:  # MetricCacheError, ScenarioError, SceneV2Error included
         raise MetricCacheError(f"{p}: {exc}") from None
+    except (TypeError, KeyError, AttributeError, IndexError) as exc:  # a structure NAVSIM does not write
+        raise MetricCacheError(f"{p}: not a NAVSIM metric cache ({type(exc).__name__}: {exc})") from None
 
 
 def iter_metric_cache(path: "os.PathLike | str") -> Iterator[Scenario]:

@@ -130,3 +130,53 @@ def test_observation_keeps_the_cached_polygons():
     import shapely
     exact = shapely.get_coordinates(obs.polygons).reshape(-1, 5, 2)[:, :4]
     assert np.abs(coords[:, :4] - exact).max() < 1e-8
+
+
+def _partial_copy(src: Path, dst: Path, count: int) -> Path:
+    """The first ``count`` caches of ``src`` as a new folder (links), listed under another machine's paths."""
+    (dst / "metadata").mkdir(parents=True)
+    listed = ["file_name"]
+    for token, log, file in cache_files(src)[:count]:
+        target = dst / file.relative_to(src)
+        target.parent.mkdir(parents=True)
+        target.symlink_to(file)
+        listed.append(f"/other/machine/{file.relative_to(src)}")
+    (dst / "metadata" / "m.csv").write_text("\n".join(listed) + "\n")
+    return dst
+
+
+@needs_golden
+def test_pdms_score_cli_on_a_cache_folder(tmp_path, capsys):
+    """``pdms-score FOLDER`` on part of the official v1.1 folder writes the official rows; a v2.2 folder
+    needs --metric epdms."""
+    import pandas as pd
+
+    from pdms.cli import main
+
+    folder = _partial_copy(GOLDEN / "v1.1" / "metric_cache", tmp_path / "v11", 5)
+    out = tmp_path / "human.csv"
+    assert main([str(folder), "-t", str(GOLDEN / "trajectories" / "human.csv"), "-o", str(out), "--no-progress"]) == 0
+    ours = pd.read_csv(out, index_col=0).iloc[:-1].set_index("token")
+    official = pd.read_csv(GOLDEN / "v1.1" / "official_human.csv", index_col=0).set_index("token")
+    assert len(ours) == 5
+    metrics = [c for c in ours.columns if c != "valid"]
+    assert (ours[metrics] - official.loc[ours.index, metrics]).abs().to_numpy().max() <= 1e-6
+    capsys.readouterr()
+    v22 = _partial_copy(GOLDEN / "v2.2" / "metric_cache", tmp_path / "v22", 2)
+    code = main([str(v22), "-t", str(GOLDEN / "trajectories" / "human.csv"), "-o", str(tmp_path / "x.csv"),
+                 "--no-progress"])
+    assert code == 2 and "score them with --metric epdms" in capsys.readouterr().err
+
+
+def test_a_cache_missing_a_field_names_it(tmp_path):
+    """An allowed class with unexpected content is a one-line error naming the class and field."""
+    from pdms.navsim_cache import load_scene
+
+    module = b"navsim.planning.metric_caching.metric_cache"
+    payload = (b"\x80\x04\x8c" + bytes([len(module)]) + module + b"\x8c\x0bMetricCache\x93)\x81"  # MetricCache()
+               b"}\x8c\x0atrajectoryK\x01sb.")  # state {"trajectory": 1}
+    file = tmp_path / "log" / "unknown" / "tok" / "metric_cache.pkl"
+    _write_cache(file, payload)
+    assert load_metric_cache(file).fields == {"trajectory": 1}
+    with pytest.raises(MetricCacheError, match="MetricCache has no field 'ego_state'"):
+        load_scene(file)
