@@ -10,12 +10,13 @@ a frame's ego pose is its rear axle: ``ego2global_translation[:2]`` and the yaw 
 """
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from pdms import safe_pickle
 
 Frame = dict[str, Any]
 
@@ -78,14 +79,21 @@ def list_log_files(log_dir: Path, log_names: Sequence[str] | None = None) -> lis
 
 
 def load_log(path: Path, validate: bool = True) -> list[Frame]:
-    """Unpickle one OpenScene log and (by default) check every frame for the keys NAVSIM reads."""
+    """Unpickle one OpenScene log and (by default) check every frame for the keys NAVSIM reads.
+
+    Logs come from users, so they are unpickled with the restricted loader (numpy arrays and builtin data
+    only): a log naming any other global fails here, naming it, and nothing in it runs (NAVSIM itself loads
+    logs unrestricted).
+    """
     path = Path(path)
     try:
         with open(path, "rb") as handle:
-            frames = pickle.load(handle)
+            frames = safe_pickle.load(handle)
     except FileNotFoundError:
         raise LogFormatError(f"log {path} does not exist") from None
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as err:
+    except safe_pickle.UnsafePickleError as err:
+        raise LogFormatError(f"log {path} is not a safe pickle: {err}") from None
+    except safe_pickle.UNREADABLE_PICKLE_ERRORS as err:
         raise LogFormatError(f"log {path} is not a readable pickle ({type(err).__name__}: {err})") from None
     if not isinstance(frames, list):
         raise LogFormatError(f"log {path} holds a {type(frames).__name__}, expected a list of frame dicts")

@@ -27,7 +27,6 @@ import importlib
 import io
 import pickle
 import pickletools
-import sys
 from types import MappingProxyType
 from typing import Any, BinaryIO, Mapping
 
@@ -143,72 +142,70 @@ def loads(data: bytes, *, extra_globals: Mapping[Global, Any] | None = None) -> 
 # --------------------------------------------------------------------------------------------------------------
 # Writing
 
-
-def _portable_names() -> dict[int, tuple[Any, Global]]:
-    """id(object) -> (object, the name it is written under); the object is kept so that its id stays unique."""
-    names: dict[int, tuple[Any, Global]] = {}
-    for submodule, name in _NUMPY_REBUILDERS:
-        target = _numpy_private(submodule, name)
-        names[id(target)] = (target, (sys.intern(f"{_LEGACY}.{submodule}"), name))  # one module string, memoised
-    for key, target in DEFAULT_GLOBALS.items():
-        if not key[0].startswith("numpy."):
-            names[id(target)] = (target, key)
-    names[id(np.ndarray)] = (np.ndarray, ("numpy", "ndarray"))
-    names[id(np.dtype)] = (np.dtype, ("numpy", "dtype"))
-    return names
+# Every global dump_portable writes, as it writes it: numpy's numpy-1 spellings (numpy 1.23 .. 2.x import each
+# without a warning; protocol 5's ``numeric._frombuffer`` would warn under numpy 2) and the builtin data types.
+_WRITTEN: tuple[Global, ...] = (
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"), ("numpy", "ndarray"),
+    ("numpy", "dtype"), ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"),
+    ("collections", "OrderedDict"),
+)
 
 
-_PORTABLE_NAMES = _portable_names()
+def _declarations(protocol: int) -> bytes:
+    """Opcodes that leave global ``_WRITTEN[i]`` in memo slot ``i`` and the stack empty.
+
+    The pickler is then started with these objects already in its memo, so each use of one is a memo get:
+    the names above are the only numpy names a portable pickle spells out, whatever numpy runs here.
+    """
+    out = [pickle.PROTO + bytes([protocol])]
+    for slot, (module, name) in enumerate(_WRITTEN):
+        if protocol >= 4:
+            out += [pickle.SHORT_BINUNICODE + bytes([len(module)]) + module.encode("ascii"),
+                    pickle.SHORT_BINUNICODE + bytes([len(name)]) + name.encode("ascii"), pickle.STACK_GLOBAL,
+                    pickle.MEMOIZE]
+        else:
+            out += [pickle.GLOBAL + f"{module}\n{name}\n".encode("ascii"), pickle.BINPUT + bytes([slot])]
+        out.append(pickle.POP)
+    return b"".join(out)
 
 
-def _describe(obj: Any) -> str:
-    module = getattr(obj, "__module__", None) or type(obj).__module__
-    name = getattr(obj, "__qualname__", None) or type(obj).__qualname__
-    return f"{module}.{name}"
+class _PortablePickler(pickle.Pickler):
+    """Writes arrays through ``ndarray.__reduce__``; numpy's and the builtin globals come from the memo."""
 
-
-class _PortablePickler(pickle._Pickler):  # the Python pickler: its save_global can be overridden
-    """Writes arrays through ``ndarray.__reduce__`` and every global under its numpy-1 name, refusing others."""
+    def __init__(self, file: BinaryIO, protocol: int):
+        super().__init__(file, protocol)
+        self.memo = {id(target): (slot, target) for slot, target in
+                     enumerate(DEFAULT_GLOBALS[key] for key in _WRITTEN)}
 
     def reducer_override(self, obj: Any) -> Any:
         if isinstance(obj, np.ndarray):
             if type(obj) is not np.ndarray:
-                raise pickle.PicklingError(f"dump_portable writes plain numpy arrays only, not {_describe(type(obj))}"
-                                           " (convert with np.asarray, minding what the subclass carries)")
-            # (_reconstruct, (ndarray, (0,), b'b'), (1, shape, dtype, fortran, bytes | list)): the form every
-            # numpy version reads; protocol 5's ``_frombuffer`` path warns when numpy 2 loads its numpy-1 name
-            return obj.__reduce__()
+                kind = type(obj)
+                raise pickle.PicklingError(f"dump_portable writes plain numpy arrays only, not "
+                                           f"{kind.__module__}.{kind.__qualname__} (convert with np.asarray, "
+                                           "minding what the subclass carries)")
+            return obj.__reduce__()  # (_reconstruct, (ndarray, (0,), b'b'), (1, shape, dtype, fortran, data))
         return NotImplemented
 
-    def save_global(self, obj: Any, name: str | None = None) -> None:
-        entry = _PORTABLE_NAMES.get(id(obj))
-        if entry is None or entry[0] is not obj:
-            raise pickle.PicklingError(
-                f"dump_portable refuses global {_describe(obj)}: only numpy arrays, numpy scalars and builtin "
-                "containers load under every numpy and through the restricted loader")
-        module, qualname = entry[1]
-        if self.proto >= 4:
-            self.save(module)
-            self.save(qualname)
-            self.write(pickle.STACK_GLOBAL)
-        else:
-            self.write(pickle.GLOBAL + f"{module}\n{qualname}\n".encode("ascii"))
-        self.memoize(obj)
 
+class _WrittenCheck(RestrictedUnpickler):
+    """Loads back what was just written, allowing only the globals of ``_WRITTEN``."""
 
-# the base class dispatches plain functions straight to its own save_global, which would bypass the override
-_PortablePickler.dispatch = {kind: _PortablePickler.save_global if saver is pickle._Pickler.save_global else saver
-                             for kind, saver in pickle._Pickler.dispatch.items()}
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _WRITTEN:
+            return DEFAULT_GLOBALS[(module, name)]
+        raise UnsafePickleError(module, name)
 
 
 def dump_portable(obj: Any, file: BinaryIO, protocol: int = PORTABLE_PROTOCOL) -> None:
     """Pickle ``obj`` so that numpy 1.23 .. 2.x load it (plain ``pickle.load`` or :func:`load`).
 
     ``obj`` may hold numpy arrays (any dtype numpy 1.23 knows, any shape and memory order), numpy scalars,
-    dtypes and Python's builtin data (None, bool, int, float, complex, str, bytes, tuple, list,
-    dict, set, frozenset, OrderedDict; bytearray with protocol 5). Anything else raises ``pickle.PicklingError`` naming it.
+    dtypes and Python's builtin data (None, bool, int, float, complex, str, bytes, tuple, list, dict, set,
+    frozenset, OrderedDict; bytearray with protocol 5). Anything else raises ``pickle.PicklingError`` naming
+    it, and nothing is written.
     """
-    file.write(dumps_portable(obj, protocol))  # pickled in full first: a refused object writes nothing
+    file.write(dumps_portable(obj, protocol))
 
 
 def dumps_portable(obj: Any, protocol: int = PORTABLE_PROTOCOL) -> bytes:
@@ -216,9 +213,16 @@ def dumps_portable(obj: Any, protocol: int = PORTABLE_PROTOCOL) -> bytes:
     if protocol not in _PORTABLE_PROTOCOLS:
         raise ValueError(f"dump_portable writes protocols {_PORTABLE_PROTOCOLS}, not {protocol!r}")
     buffer = io.BytesIO()
-    _PortablePickler(buffer, protocol).dump(obj)
-    return buffer.getvalue()
-
+    buffer.write(_declarations(protocol))
+    _PortablePickler(buffer, protocol).dump(obj)  # starts with its own PROTO opcode, which a loader accepts
+    data = buffer.getvalue()
+    try:  # any other global (a class, a function, a numpy-2-only dtype's helper) is caught here, by name
+        _WrittenCheck(io.BytesIO(data)).load()
+    except UnsafePickleError as err:
+        raise pickle.PicklingError(f"dump_portable refuses global {_printable(err.module)}.{_printable(err.name)}: "
+                                   "only numpy arrays, numpy scalars and builtin containers load under every "
+                                   "numpy and through the restricted loader") from None
+    return data
 
 # --------------------------------------------------------------------------------------------------------------
 # Inspecting

@@ -1,6 +1,7 @@
 """`navsim-bridge cache`: builds, resumes, parallelises, reports failures, and fails cleanly on bad input."""
 import gzip
 import json
+import os
 import pickle
 import shutil
 import sqlite3
@@ -110,6 +111,25 @@ def test_corrupt_pickle(mini_root, tmp_path, capsys):
     code, _, err = _run(capsys, "cache", "--split", "minitest", "--data-root", str(root), "--out", str(tmp_path / "c"),
                         "--no-progress")
     assert code == 2 and "mini-log-1.pkl is not a readable pickle" in err
+
+
+class _Payload:
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return os.system, (self.command,)
+
+
+def test_log_holding_a_code_payload_is_refused_and_not_run(mini_root, tmp_path, capsys):
+    root = _copy_root(mini_root, tmp_path)
+    marker = tmp_path / "pwned"
+    (root / "navsim_logs" / "mini" / "mini-log-1.pkl").write_bytes(pickle.dumps(_Payload(f"touch {marker}")))
+    code, _, err = _run(capsys, "cache", "--split", "minitest", "--data-root", str(root), "--out", str(tmp_path / "c"),
+                        "--no-progress")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "mini-log-1.pkl is not a safe pickle: refuses global " in err and ".system" in err
+    assert not marker.exists()
 
 
 def test_failed_scene_is_reported_and_the_rest_built(mini_root, tmp_path, capsys):

@@ -1,4 +1,5 @@
 """OpenScene log pickles read back as NAVSIM reads them; bad logs fail with a clear error."""
+import os
 import pickle
 
 import numpy as np
@@ -8,6 +9,8 @@ from navsim_bridge.logs import (
     LogFormatError, absolute_to_relative, frame_ego_pose, frame_objects_global, list_log_files, load_log,
     quaternion_yaw, relative_to_absolute,
 )
+from pdms.safe_pickle import dump_portable
+from pickle_digest import digest
 
 
 def test_log_round_trip_and_ego_pose(tmp_path, log_factory, log_writer):
@@ -56,6 +59,43 @@ def test_corrupt_pickle_names_the_file(tmp_path):
     bad.write_bytes(b"not a pickle at all")
     with pytest.raises(LogFormatError, match="broken.pkl.*not a readable pickle"):
         load_log(bad)
+
+
+class _Payload:
+    """Unpickled unrestricted, runs a shell command (what a hostile "log" holds)."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return os.system, (self.command,)
+
+
+@pytest.mark.parametrize("where", ["whole file", "inside a frame"])
+def test_log_with_a_code_payload_is_refused_unrun(tmp_path, frame_factory, where):
+    marker = tmp_path / "pwned"
+    payload = _Payload(f"touch {marker}")
+    if where == "whole file":
+        content = payload
+    else:
+        content = [frame_factory("tok", 0, log_name="evil")]
+        content[0]["anns"]["instance_tokens"] = [payload]
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(pickle.dumps(content))
+    with pytest.raises(LogFormatError, match=r"evil\.pkl is not a safe pickle: refuses global (os|posix)\.system") as info:
+        load_log(path)
+    assert "\n" not in str(info.value)
+    assert not marker.exists()
+
+
+def test_logs_numpy_writes_today_and_portable_logs_both_load(tmp_path, log_factory):
+    frames = log_factory(4)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "log-a.pkl").write_bytes(pickle.dumps(frames, protocol=5))
+    with open(tmp_path / "log-a.pkl", "wb") as handle:
+        dump_portable(frames, handle)
+    for path in (tmp_path / "a" / "log-a.pkl", tmp_path / "log-a.pkl"):
+        assert digest(load_log(path)) == digest(frames)
 
 
 @pytest.mark.parametrize(

@@ -310,10 +310,12 @@ def test_pickle_globals_lists_what_the_unpickler_asks_for(protocol):
 
 
 def test_pickle_globals_follows_memoised_module_names():
-    data = dumps_portable([np.zeros(2), np.float64(1.0)], protocol=4)
-    assert data.count(b"numpy.core.multiarray") == 1  # the second global reuses the memoised module string
-    assert pickle_globals(data) == [("numpy.core.multiarray", "_reconstruct"), ("numpy", "ndarray"),
-                                    ("numpy", "dtype"), ("numpy.core.multiarray", "scalar")]
+    # "os" is memoised once and fetched back for the second STACK_GLOBAL, as picklers do for repeated modules
+    data = (b"\x80\x04" + _str("os") + pickle.MEMOIZE + _str("system") + pickle.STACK_GLOBAL + pickle.BINGET + b"\x00"
+            + _str("popen") + pickle.STACK_GLOBAL + pickle.TUPLE2 + pickle.STOP)
+    assert pickle_globals(data) == [("os", "system"), ("os", "popen")]
+    with pytest.raises(UnsafePickleError, match="os.system"):
+        loads(data)
 
 
 def test_pickle_globals_executes_nothing_and_rejects_garbage(tmp_path):

@@ -16,13 +16,14 @@ import argparse
 import json
 import math
 import multiprocessing as mp
-import pickle
 import shutil
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from pdms.safe_pickle import dump_portable
 
 from ..maps.builder import MapBuilder
 from ..maps.schema import CITIES, NUPLAN_MAP_VERSION
@@ -99,7 +100,7 @@ def _run_job(job_index: int, out: Path, config: WorldConfig, n_frames: int) -> t
     pkl = out / "navsim_logs" / folder / f"{job.log_name}.pkl"
     pkl.parent.mkdir(parents=True, exist_ok=True)
     with open(pkl, "wb") as fh:
-        pickle.dump(frames, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        dump_portable(frames, fh)  # numpy-1 global names: NAVSIM's numpy 1.23 reads it whatever numpy writes
     kinds: dict[str, int] = {}
     for a in plan.actors[1:]:
         kinds[a.kind] = kinds.get(a.kind, 0) + 1
