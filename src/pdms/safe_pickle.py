@@ -103,6 +103,9 @@ class UnsafePickleError(ValueError, pickle.UnpicklingError):
         super().__init__(f"refuses global {_printable(module)}.{_printable(name)} (the restricted unpickler "
                          "loads only numpy arrays, numpy scalars and builtin containers)")
 
+    def __reduce__(self):  # crosses process boundaries intact (the message is rebuilt from the names)
+        return type(self), (self.module, self.name)
+
 
 # --------------------------------------------------------------------------------------------------------------
 # Reading

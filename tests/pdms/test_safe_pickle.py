@@ -74,6 +74,8 @@ def test_refusal_names_the_global_on_one_line():
     with pytest.raises(UnsafePickleError, match=r"refuses global os\.system \(") as info:
         loads(b"cos\nsystem\n(" + _str("true") + b"tR.")
     assert (info.value.module, info.value.name) == ("os", "system")
+    copied = pickle.loads(pickle.dumps(info.value))  # as a worker process hands it back
+    assert type(copied) is UnsafePickleError and str(copied) == str(info.value)
     with pytest.raises(UnsafePickleError) as info:
         loads(b"\x80\x04" + _str("os\nfake") + _str("sys\rtem") + b"\x93.")
     assert "\n" not in str(info.value) and "\r" not in str(info.value) and "os\\nfake" in str(info.value)
