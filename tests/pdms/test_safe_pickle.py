@@ -74,6 +74,8 @@ def test_refusal_names_the_global_on_one_line():
     with pytest.raises(UnsafePickleError, match=r"refuses global os\.system \(") as info:
         loads(b"cos\nsystem\n(" + _str("true") + b"tR.")
     assert (info.value.module, info.value.name) == ("os", "system")
+    copied = pickle.loads(pickle.dumps(info.value))  # as a worker process hands it back
+    assert type(copied) is UnsafePickleError and str(copied) == str(info.value)
     with pytest.raises(UnsafePickleError) as info:
         loads(b"\x80\x04" + _str("os\nfake") + _str("sys\rtem") + b"\x93.")
     assert "\n" not in str(info.value) and "\r" not in str(info.value) and "os\\nfake" in str(info.value)
@@ -310,10 +312,12 @@ def test_pickle_globals_lists_what_the_unpickler_asks_for(protocol):
 
 
 def test_pickle_globals_follows_memoised_module_names():
-    data = dumps_portable([np.zeros(2), np.float64(1.0)], protocol=4)
-    assert data.count(b"numpy.core.multiarray") == 1  # the second global reuses the memoised module string
-    assert pickle_globals(data) == [("numpy.core.multiarray", "_reconstruct"), ("numpy", "ndarray"),
-                                    ("numpy", "dtype"), ("numpy.core.multiarray", "scalar")]
+    # "os" is memoised once and fetched back for the second STACK_GLOBAL, as picklers do for repeated modules
+    data = (b"\x80\x04" + _str("os") + pickle.MEMOIZE + _str("system") + pickle.STACK_GLOBAL + pickle.BINGET + b"\x00"
+            + _str("popen") + pickle.STACK_GLOBAL + pickle.TUPLE2 + pickle.STOP)
+    assert pickle_globals(data) == [("os", "system"), ("os", "popen")]
+    with pytest.raises(UnsafePickleError, match="os.system"):
+        loads(data)
 
 
 def test_pickle_globals_executes_nothing_and_rejects_garbage(tmp_path):
