@@ -293,6 +293,18 @@ def _values(m: EPDMSProposalMetrics, sel, ep: np.ndarray) -> dict[str, np.ndarra
             "lk": m.lk[sel], "hc": m.hc[sel]}
 
 
+def human_penalty_filter(raw: dict[str, np.ndarray], human: dict[str, float]
+                         ) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
+    """NAVSIM v2.2's filter: every metric the human scores exactly 0 on becomes 1 for the candidates.
+
+    raw: metric -> (G,) candidate values; human: metric -> the human's value. Returns the filtered values and
+    the overridden metrics (a human 0.5, e.g. DDC or a static-object NC, does not trigger it).
+    """
+    overridden = tuple(k for k in METRICS if human[k] == 0)
+    final = {k: (np.ones_like(v) if k in overridden else v.copy()) for k, v in raw.items()}
+    return final, overridden
+
+
 def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDMSConfig()) -> EPDMSResult:
     """EPDMS of G candidates (G, 8, 3) (or one (8, 3)) against one v2 scene; EC stays NaN (see module doc)."""
     cand = _check_candidates(scene.token, candidates)
@@ -321,9 +333,7 @@ def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDM
         h = proposal_metrics_v2(scene, states[num_g + 1:], config, None)
         h_ep = normalised_progress(h.progress_raw, h.multiplier, config.progress_distance_threshold)
         human_values = {k: float(v[0]) for k, v in _values(h, slice(None), h_ep).items()}
-        overridden = tuple(k for k in METRICS if human_values[k] == 0)
-        for k in overridden:
-            final[k] = np.ones(num_g)
+        final, overridden = human_penalty_filter(raw, human_values)
     w = config.weights
     scorer = (raw["nc"] * raw["dac"] * raw["tlc"] * raw["ddc"]) * (
         (raw["ep"] * w[0] + raw["ttc"] * w[1] + raw["lk"] * w[2] + raw["hc"] * w[3]) / w[:4].sum())
@@ -405,5 +415,5 @@ def mean_row(rows: Sequence[dict]) -> dict:
 
 
 __all__ = ["AVERAGE_TOKEN", "COLUMNS", "EPDMSProposalMetrics", "EPDMSResult", "EXTENDED_COMFORT_TERMS",
-           "add_extended_comfort", "history_states", "log_replay_observation", "mean_row", "normalised_progress",
+           "add_extended_comfort", "history_states", "human_penalty_filter", "log_replay_observation", "mean_row", "normalised_progress",
            "predecessors", "proposal_metrics_v2", "score_epdms", "score_epdms_batch", "score_proposals_epdms"]

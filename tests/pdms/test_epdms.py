@@ -182,3 +182,16 @@ def test_v11_scenes_are_refused_with_a_clear_message():
     v11 = load_scene(next((GOLDEN / "v1.1" / "metric_cache").glob("*/unknown/*/metric_cache.pkl")))
     with pytest.raises(ScenarioError, match="EPDMS needs a NAVSIM v2 scene"):
         score_epdms(v11, np.zeros((8, 3)))
+
+
+def test_human_filter_triggers_on_exactly_zero_only():
+    from pdms.epdms import human_penalty_filter
+
+    raw = {m: np.array([0.0, 0.5, 1.0]) for m in METRICS}
+    human = {m: 1.0 for m in METRICS} | {"tlc": 0.0, "ddc": 0.5, "nc": 0.5, "lk": 0.0}
+    final, overridden = human_penalty_filter(raw, human)
+    assert overridden == ("tlc", "lk")
+    for m in METRICS:
+        expected = np.ones(3) if m in ("tlc", "lk") else raw[m]
+        np.testing.assert_array_equal(final[m], expected)
+    assert raw["tlc"][0] == 0.0  # the raw values are left alone
