@@ -136,18 +136,29 @@ def _navsim_dataclasses() -> Any:
 
 
 def build_ego_statuses(history: Sequence[Frame], float32_poses: bool = True) -> list[EgoStatus]:
-    """Ego statuses of the history frames (last = current). ``float32_poses`` as on NAVSIM's evaluation path."""
-    global_poses = frames_ego_poses(history)
-    local = absolute_to_relative(global_poses[-1], global_poses)
+    """Ego statuses of the history frames (last = current), bit for bit NAVSIM v1.1's.
+
+    ``float32_poses=True`` reproduces the ego statuses of ``AgentInput.from_scene_dict_list`` (the evaluation
+    path): global poses as in :func:`~navsim_bridge.logs.frame_ego_pose` (pyquaternion's yaw), made relative to
+    the current one by :func:`~navsim_bridge.logs.absolute_to_relative` (``convert_absolute_to_relative_se2_array``),
+    each row then ``np.array(row, dtype=np.float32)``; velocity / acceleration ``np.array(ego_dynamic_state[:2]``
+    / ``[2:], dtype=np.float32)`` of the stored values. ``float32_poses=False`` gives ``Scene.get_agent_input``'s
+    float64 rows of ``get_history_trajectory`` instead (same arithmetic, no cast).
+
+    ``driving_command`` is the stored array itself, as in NAVSIM; a log that stores it as a list gets an array
+    of the same values (NAVSIM would pass the list on).
+    """
+    global_poses = frames_ego_poses(history)  # (T, 3) float64
+    local = absolute_to_relative(global_poses[-1], global_poses)  # (T, 3) float64
     statuses = []
-    for frame, pose in zip(history, local):
-        dyn = np.asarray(frame["ego_dynamic_state"], dtype=np.float64)
+    for index, frame in enumerate(history):
+        dynamic_state = frame["ego_dynamic_state"]
         statuses.append(
             EgoStatus(
-                ego_pose=pose.astype(np.float32) if float32_poses else pose,
-                ego_velocity=dyn[:2].astype(np.float32),
-                ego_acceleration=dyn[2:4].astype(np.float32),
-                driving_command=np.asarray(frame["driving_command"], dtype=np.int64),
+                ego_pose=np.array(local[index], dtype=np.float32) if float32_poses else local[index],
+                ego_velocity=np.array(dynamic_state[:2], dtype=np.float32),
+                ego_acceleration=np.array(dynamic_state[2:], dtype=np.float32),
+                driving_command=np.asarray(frame["driving_command"]),
             )
         )
     return statuses

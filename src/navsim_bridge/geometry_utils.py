@@ -41,7 +41,9 @@ def yaw_to_quaternion(yaw: np.ndarray | float) -> np.ndarray:
 def quaternion_to_yaw(q: np.ndarray) -> np.ndarray:
     """Yaw (rotation about z) of ``[w, x, y, z]`` quaternions, shape ``(..., 4) -> (...)``.
 
-    Same value as pyquaternion's ``Quaternion(*q).yaw_pitch_roll[0]``; non-unit quaternions are normalised.
+    The textbook z-y-x yaw, non-unit quaternions normalised. Not NAVSIM's bits: pyquaternion, which NAVSIM reads
+    poses with, normalises only off-unit quaternions and writes ``w z - x y``; for that value use
+    :func:`navsim_bridge.logs.quaternion_yaw`.
     """
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -10,6 +10,7 @@ a frame's ego pose is its rear axle: ``ego2global_translation[:2]`` and the yaw 
 """
 from __future__ import annotations
 
+import math
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,14 +150,30 @@ def normalize_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return np.arctan2(np.sin(angle), np.cos(angle))
 
 
-def quaternion_yaw(q: Sequence[float]) -> float:
-    """Yaw of a (w, x, y, z) quaternion, normalised first; equals pyquaternion's ``yaw_pitch_roll[0]``."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+def quaternion_yaw(q: Sequence[float]) -> np.float64:
+    """Yaw of a (w, x, y, z) quaternion, bit for bit what NAVSIM reads: ``Quaternion(*q).yaw_pitch_roll[0]``.
+
+    Reproduces pyquaternion (0.9.5 - 0.9.9) step by step, in its float order:
+
+    * the four entries become Python floats, then one float64 array;
+    * the quaternion is normalised only when ``abs(1 - q.q) >= 1e-14`` (``q.q`` by ``np.dot``), and then divided
+      by ``math.sqrt(q.q)``; a unit quaternion is used as stored, unscaled;
+    * ``yaw = arctan2(2 (w z - x y), 1 - 2 (y**2 + z**2))`` on float64 scalars. pyquaternion's yaw has
+      ``- x y`` where the textbook z-y-x yaw has ``+ x y``; for the planar quaternions of a ground vehicle
+      (x = y = 0) the two agree, for a pitched or rolled one only pyquaternion's is NAVSIM's.
+    """
+    quat = np.asarray([float(e) for e in q])  # (4,) float64
+    sum_of_squares = np.dot(quat, quat)
+    if not abs(1.0 - sum_of_squares) < 1e-14:
+        norm = math.sqrt(sum_of_squares)
+        if norm > 0:
+            quat = quat / norm
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    return np.arctan2(2 * (w * z - x * y), 1 - 2 * (y ** 2 + z ** 2))
 
 
 def frame_ego_pose(frame: Frame) -> np.ndarray:
-    """Global rear-axle pose ``(3,)`` float64 of one frame."""
+    """Global rear-axle pose ``(3,)`` float64 of one frame (NAVSIM's ``global_ego_pose`` of a frame dict)."""
     translation = frame["ego2global_translation"]
     return np.array(
         [translation[0], translation[1], quaternion_yaw(frame["ego2global_rotation"])], dtype=np.float64
@@ -164,20 +181,31 @@ def frame_ego_pose(frame: Frame) -> np.ndarray:
 
 
 def frames_ego_poses(frames: Sequence[Frame]) -> np.ndarray:
-    """Global rear-axle poses ``(N, 3)``."""
-    return np.stack([frame_ego_pose(f) for f in frames]) if frames else np.zeros((0, 3))
+    """Global rear-axle poses ``(N, 3)`` float64, C-contiguous (NAVSIM's ``np.array(global_ego_poses)``)."""
+    if not frames:
+        return np.zeros((0, 3))
+    return np.array([frame_ego_pose(f) for f in frames], dtype=np.float64)
 
 
 def absolute_to_relative(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Express global poses ``(N, 3)`` in the frame of ``origin`` (3,); heading wrapped to [-pi, pi]."""
+    """Express global poses ``(N, 3)`` in the frame of ``origin`` (3,); heading wrapped to [-pi, pi].
+
+    Bit for bit NAVSIM v1.1's ``convert_absolute_to_relative_se2_array(StateSE2(*origin), poses)``: the same
+    numpy operations on the same array layouts, in the same order. The rotation is a matrix product
+    ``(N, 2) @ (2, 2)`` as there: numpy hands it to BLAS, whose kernels may fuse multiply-adds, so writing it out
+    as ``cos * dx + sin * dy`` would differ from NAVSIM in the last bit. Same numpy and BLAS, same bits.
+    """
     poses = np.asarray(poses, dtype=np.float64)
-    cos, sin = np.cos(origin[2]), np.sin(origin[2])
-    dx, dy = poses[..., 0] - origin[0], poses[..., 1] - origin[1]
-    out = np.empty_like(poses)
-    out[..., 0] = cos * dx + sin * dy
-    out[..., 1] = -sin * dx + cos * dy
-    out[..., 2] = normalize_angle(poses[..., 2] - origin[2])
-    return out
+    if poses.ndim != 2 or poses.shape[-1] != 3:
+        raise ValueError(f"poses must be (N, 3) x, y, heading, got shape {poses.shape}")
+    origin_x, origin_y, origin_heading = origin[0], origin[1], origin[2]
+    theta = -origin_heading
+    origin_array = np.array([[origin_x, origin_y, origin_heading]], dtype=np.float64)  # (1, 3)
+    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])  # (2, 2)
+    relative = poses - origin_array  # (N, 3), a new C-contiguous array
+    relative[..., :2] = relative[..., :2] @ rotation.T
+    relative[:, 2] = normalize_angle(relative[:, 2])
+    return relative
 
 
 def relative_to_absolute(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
