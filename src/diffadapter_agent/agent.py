@@ -26,14 +26,14 @@ targets. So in training mode `forward` returns an empty dict and `compute_loss` 
 (condition under no_grad, noised targets, eps prediction, MSE). In eval mode `forward` samples trajectories.
 
 Sampling is deterministic per scene: the initial noise of a scene is drawn from a generator seeded by the
-agent's seed and a CRC of the scene's features, so a scene gets the same trajectory alone, in any batch, in any
-worker.
+agent's seed and a hash of the scene's integer features (prompt token ids, image grid, uint8 pixel codes; see
+`scene_noise_seed`), so a scene gets the same trajectory alone, in any batch, in any worker, and under NAVSIM's
+runner as under `pdms-eval`; float noise in the poses cannot pick another draw.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import zlib
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -195,7 +195,7 @@ class DiffAdapterAgent(AbstractAgent):
         normalizer = self._require_normalizer()
         cond = self.condition_features(features)
         cache = self.model.prepare_adapter_memory(self.model.encode_condition(cond))
-        x_t = self._initial_noise(cond).to(self._model_device(), self.model.config.trainable_torch_dtype)
+        x_t = self._initial_noise(features).to(self._model_device(), self.model.config.trainable_torch_dtype)
 
         def eps_fn(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
             return self.model.predict_eps(cache, x, s).to(x.dtype)
@@ -203,15 +203,12 @@ class DiffAdapterAgent(AbstractAgent):
         result = sample(eps_fn, self.schedule, x_t, self._sampler)
         return normalizer.unnormalize(result.trajectory.double().cpu(), clip=True)
 
-    def _initial_noise(self, cond: Any) -> torch.Tensor:
-        """(B, 8, 3) standard normal noise, one generator per scene seeded by the scene's content."""
+    def _initial_noise(self, features: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """(B, 8, 3) float64 standard normal noise, one generator per scene, seeded by `scene_noise_seed`."""
         cfg = self.model.config
         noise = []
-        for b in range(cond.batch_size):
-            valid = cond.attention_mask[b].bool()
-            digest = zlib.crc32(cond.input_ids[b][valid].cpu().numpy().tobytes())
-            digest = zlib.crc32(cond.history_poses[b].cpu().numpy().tobytes(), digest)
-            gen = torch.Generator().manual_seed((self._seed * 1_000_003 + digest) % (2 ** 63))
+        for seed in scene_noise_seeds(features, self._seed):
+            gen = torch.Generator().manual_seed(seed)
             noise.append(torch.randn((cfg.num_future_poses, cfg.pose_dim), generator=gen, dtype=torch.float64))
         return torch.stack(noise)
 
@@ -430,6 +427,54 @@ class DiffAdapterAgent(AbstractAgent):
 
 
 # ---------------------------------------------------------------------------------------- helpers
+
+
+def scene_noise_seed(base_seed: int, input_ids: np.ndarray, image_grid_thw: np.ndarray,
+                     pixels: np.ndarray) -> int:
+    """Seed of one scene's initial sampling noise, from integer content only (docs/model.md, "Sampling noise").
+
+    input_ids: (L,) the prompt's valid token ids; image_grid_thw: (images, 3); pixels: the scene's image patches,
+    uint8 codes (what the features store for Qwen-style processors) or, for a processor whose output has no exact
+    uint8 form, its float32 values. Hashed with BLAKE2b (8 bytes) over fixed little-endian encodings, so the seed
+    is the same in every process and on every platform. No float the bridge computes (poses, velocities) enters
+    directly: they reach the seed only through the prompt, whose 2-decimal text the model reads anyway, so a
+    last-bit difference in an AgentInput changes neither the prompt nor the seed.
+    """
+    digest = hashlib.blake2b(digest_size=8, person=b"diffadapter-eps")
+    digest.update(int(base_seed).to_bytes(8, "little", signed=True))
+    pixels = np.asarray(pixels)
+    parts = (np.asarray(input_ids, dtype="<i8"), np.asarray(image_grid_thw, dtype="<i8"),
+             pixels if pixels.dtype == np.uint8 else pixels.astype("<f4"))
+    for part in parts:
+        digest.update(np.asarray(part.shape, dtype="<i8").tobytes())
+        digest.update(part.dtype.str.encode())
+        digest.update(np.ascontiguousarray(part).tobytes())
+    return int.from_bytes(digest.digest(), "little") % (2 ** 63)
+
+
+def scene_noise_seeds(features: Mapping[str, torch.Tensor], base_seed: int) -> List[int]:
+    """`scene_noise_seed` of every scene of a collated (or NAVSIM-default-collated) feature batch."""
+    mask = features["attention_mask"]
+    batch_size = int(mask.shape[0])
+    grid = features["image_grid_thw"].reshape(-1, 3).cpu().numpy()  # (images, 3)
+    if grid.shape[0] % batch_size:
+        raise ValueError(f"{grid.shape[0]} image grids for {batch_size} scenes")
+    per_scene = grid.shape[0] // batch_size
+    key = "pixel_values_u8" if "pixel_values_u8" in features else "pixel_values"
+    pixels = features[key].cpu()
+    if key == "pixel_values":
+        pixels = pixels.float()
+    if pixels.dim() == 3:  # stacked by a default collate: (B, P, D)
+        scene_pixels = [pixels[b] for b in range(batch_size)]
+    else:  # concatenated: (sum P, D), each image t * h * w patches
+        counts = [int(np.prod(grid[b * per_scene:(b + 1) * per_scene], axis=1).sum()) for b in range(batch_size)]
+        if sum(counts) != pixels.shape[0]:
+            raise ValueError(f"{pixels.shape[0]} image patches, the image grids give {sum(counts)}")
+        scene_pixels = list(torch.split(pixels, counts))
+    ids = features["input_ids"].cpu()
+    valid = mask.bool().cpu()
+    return [scene_noise_seed(base_seed, ids[b][valid[b]].numpy(), grid[b * per_scene:(b + 1) * per_scene],
+                             scene_pixels[b].numpy()) for b in range(batch_size)]
 
 
 def _ego_status(batch: Mapping[str, torch.Tensor], device: Any) -> Optional[torch.Tensor]:

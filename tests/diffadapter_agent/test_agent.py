@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.agent import DiffAdapterAgent, decode_pixels, encode_pixels
+from diffadapter_agent.agent import DiffAdapterAgent, decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
 from diffadapter_agent.checkpoint import CheckpointError
 from diffadapter_agent.diffusion import fit_pose_normalizer
 from diffadapter_agent.navsim_compat import Trajectory
@@ -152,3 +152,97 @@ def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(ag
     np.testing.assert_array_equal(fresh.compute_trajectories([_input()]), agent.compute_trajectories([_input()]))
     with pytest.raises(CheckpointError, match="ego_status_input"):
         DiffAdapterAgent(seed=3, model={"ego_status_input": True}).load_weights(path)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Issue 11 section 2: the per-scene noise must not depend on the last bits of the agent input's floats.
+
+CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
+
+
+def _bridge_input(root, seed, yaw_rate):
+    """The bridge's AgentInput of a 4-frame scene at UTM coordinates (straight: the issue's ~1e-10 m offsets)."""
+    from PIL import Image
+
+    from navsim_bridge.agent_input import build_agent_input
+
+    rng = np.random.default_rng(seed)
+    x, y = 664_430.17 + rng.uniform(-500, 500), 3_997_672.58 + rng.uniform(-500, 500)
+    heading, speed = rng.uniform(-np.pi, np.pi), rng.uniform(2.0, 15.0)
+    frames = []
+    for i in range(4):
+        yaw = heading + yaw_rate * 0.5 * i
+        token = f"s{seed}-{i}"
+        cams = {name: {"data_path": f"log/{name}/{token}.jpg", "sensor2lidar_rotation": np.eye(3),
+                       "sensor2lidar_translation": np.array([1.5, 0.0, 1.6]), "distortion": np.zeros(5),
+                       "cam_intrinsic": np.array([[100.0, 0, 160], [0, 100.0, 90], [0, 0, 1]])} for name in CAMERAS}
+        frames.append({"token": token, "ego2global_translation": np.array([x, y, 0.0]),
+                       "ego2global_rotation": np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]),
+                       "ego_dynamic_state": [speed, 0.0, rng.normal(), rng.normal()],
+                       "driving_command": np.eye(4, dtype=np.int64)[seed % 4], "cams": cams})
+        x, y = x + speed * 0.5 * np.cos(yaw), y + speed * 0.5 * np.sin(yaw)
+    image = root / "log" / "CAM_F0" / f"s{seed}-3.jpg"
+    image.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray((rng.random((180, 320, 3)) * 255).astype(np.uint8)).save(image)
+    return build_agent_input(frames, root)
+
+
+def _one_ulp(agent_input, direction):
+    """A copy with every float array of the input (poses, dynamics, camera calibration) moved by one ulp."""
+    import copy
+
+    out = copy.deepcopy(agent_input)
+
+    def bump(obj):
+        for name, value in vars(obj).items():
+            if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+                setattr(obj, name, np.nextafter(value, np.array(direction, dtype=value.dtype)))
+
+    for status in out.ego_statuses:
+        bump(status)
+    for cameras in out.cameras:
+        for name in vars(cameras):
+            bump(getattr(cameras, name))
+    return out
+
+
+def test_one_ulp_in_every_input_float_gives_the_same_trajectory(agent, tmp_path):
+    """NAVSIM's runner and pdms-eval must plan the same: float noise may not pick another noise draw.
+
+    The noise seed reads integers only, so it is equal exactly. The history encoder does read the float poses,
+    so one ulp of input could move the output by float32 rounding; the bound 1e-4 m allows that (measured: 0).
+    A seed over the poses' float bytes (the rule before) drew other noise here: trajectories 25-36 m apart.
+    """
+    inputs = [_bridge_input(tmp_path, seed, rate) for seed, rate in ((0, 0.0), (1, 0.2))]  # straight, turning
+    assert abs(float(inputs[0].ego_statuses[0].ego_pose[1])) < 1e-8  # the issue's near-zero lateral offset
+    base_features = agent.collate([agent.build_features(a) for a in inputs])
+    base = agent.compute_trajectories(inputs)
+    for direction in (np.inf, -np.inf):
+        moved = [_one_ulp(a, direction) for a in inputs]
+        assert not np.array_equal(moved[0].ego_statuses[0].ego_pose, inputs[0].ego_statuses[0].ego_pose)
+        features = agent.collate([agent.build_features(a) for a in moved])
+        assert not torch.equal(features["history_poses"], base_features["history_poses"])  # the floats differ
+        assert torch.equal(features["input_ids"], base_features["input_ids"])  # the 2-decimal prompt does not
+        assert scene_noise_seeds(features, 3) == scene_noise_seeds(base_features, 3)
+        np.testing.assert_allclose(agent.compute_trajectories(moved), base, rtol=0, atol=1e-4)
+
+
+def test_noise_seed_reads_tokens_grid_and_pixel_codes_in_any_batch_layout(agent):
+    items = [agent.build_features(_input()), agent.build_features(_input(7.0, 4))]
+    seeds = scene_noise_seeds(agent.collate(items), 3)
+    assert scene_noise_seeds(torch.utils.data.default_collate(items), 3) == seeds  # NAVSIM's stacked layout
+    assert scene_noise_seeds(agent.collate(items[::-1]), 3) == seeds[::-1]
+    assert scene_noise_seeds(agent.collate(items), 4) != seeds and seeds[0] != seeds[1]
+    one = items[0]
+    ids = one["input_ids"][one["attention_mask"].bool()].numpy()
+    grid, codes = one["image_grid_thw"].numpy(), one["pixel_values_u8"].numpy()
+    assert seeds[0] == scene_noise_seed(3, ids, grid, codes)
+    changed = codes.copy()
+    changed[0, 0] ^= 1  # one pixel code
+    assert scene_noise_seed(3, ids, grid, changed) != seeds[0]
+    assert scene_noise_seed(3, ids[:-1], grid, codes) != seeds[0]
+    # fixed encodings: the same integers in another dtype or byte order give the same seed
+    assert scene_noise_seed(3, ids.astype(">i8"), grid.astype(np.int32), codes) == seeds[0]
+    floats = decode_pixels(one["pixel_values_u8"], agent._processor.image_processor).numpy()
+    assert scene_noise_seed(3, ids, grid, floats) == scene_noise_seed(3, ids, grid, floats.astype(">f4"))
+    assert 0 <= seeds[0] < 2 ** 63
