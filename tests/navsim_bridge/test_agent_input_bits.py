@@ -122,7 +122,8 @@ def _quaternion(rng, yaw, kind):
         return -np.array([np.cos(half), 0.0, 0.0, np.sin(half)])
     # "tilted": a small pitch and roll, where pyquaternion's yaw formula (w z - x y) is not the textbook one
     pitch, roll = rng.normal(0.0, 0.03, 2)
-    cy, sy, cp, sp, cr, sr = np.cos(half), np.sin(half), np.cos(pitch / 2), np.sin(pitch / 2), np.cos(roll / 2), np.sin(roll / 2)
+    cy, sy = np.cos(half), np.sin(half)
+    cp, sp, cr, sr = np.cos(pitch / 2), np.sin(pitch / 2), np.cos(roll / 2), np.sin(roll / 2)
     return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
@@ -140,12 +141,12 @@ def synthetic_scene(seed: int, num_frames: int = 4) -> list[dict]:
     for i in range(num_frames):
         yaw = heading + yaw_rate * 0.5 * i
         dyn = [speed, rng.normal(0, 0.2), rng.normal(0, 1.0), rng.normal(0, 0.5)]
-        dyn_kind = i % 3
+        stored = (dyn, np.array(dyn, dtype=np.float64), np.array(dyn, dtype=np.float32))[i % 3]
         frames.append({
             "token": f"s{seed}-{i}",
             "ego2global_translation": np.array([x, y, rng.uniform(0, 30)]),
             "ego2global_rotation": _quaternion(rng, yaw, kind),
-            "ego_dynamic_state": dyn if dyn_kind == 0 else np.array(dyn, dtype=np.float64 if dyn_kind == 1 else np.float32),
+            "ego_dynamic_state": stored,
             "driving_command": np.eye(4, dtype=np.int64)[rng.integers(4)],
             "cams": {},
         })
