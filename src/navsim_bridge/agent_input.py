@@ -1,6 +1,7 @@
 """What a NAVSIM agent is given: ``AgentInput`` with NAVSIM v1.1's field names, built from frame dicts.
 
-``build_agent_input`` follows ``AgentInput.from_scene_dict_list`` (NAVSIM's evaluation path):
+``build_agent_input`` gives what ``AgentInput.from_scene_dict_list`` (NAVSIM v1.1's evaluation path) gives, bit for
+bit: the same float operations in the same order and the same dtypes (see ``build_ego_statuses``):
 
 * ``ego_pose``: the history frames' global rear-axle poses expressed relative to the current one (index
   ``num_history_frames - 1``; its pose is ``(0, 0, 0)``), heading wrapped, cast to float32;
