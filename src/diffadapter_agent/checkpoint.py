@@ -8,6 +8,10 @@ Layout of one checkpoint (a directory; see docs/checkpoint-format.md):
     <ckpt>/optimizer.safetensors optional, for resuming: optimizer tensors and RNG state
     <ckpt>/trainer_state.json    optional, for resuming: step, epoch, optimizer/scheduler scalars
 
+Tensors are stored in float32 or wider: a bf16/fp16 tensor (a head trained with an explicit
+`trainable_dtype="bfloat16"`, or its AdamW moments) is widened on write, exactly, and loading casts to the
+model's own dtype. With the default float32 master weights nothing is converted.
+
 A checkpoint directory is written under a temporary name and moved into place with `os.replace`, so a reader
 never sees half a checkpoint. Loading is strict: a missing, unexpected or mis-shaped key is a
 `CheckpointError` that names it. Nothing is unpickled (no `torch.load`).
@@ -55,6 +59,17 @@ class Checkpoint:
 # ----------------------------------------------------------------------------------------------------- writing
 
 
+_NARROW_FLOATS = (torch.bfloat16, torch.float16)
+
+
+def storable(tensor: torch.Tensor) -> torch.Tensor:
+    """`tensor` detached, contiguous, on the CPU, with bf16/fp16 widened to float32 (exact) for the checkpoint."""
+    out = tensor.detach().to("cpu")
+    if out.dtype in _NARROW_FLOATS:
+        out = out.to(torch.float32)
+    return out.contiguous()
+
+
 def trainable_state_dict(module: torch.nn.Module) -> Dict[str, torch.Tensor]:
     """The parameters with `requires_grad`, detached, contiguous, on the CPU (what a checkpoint stores)."""
     return {
@@ -85,7 +100,7 @@ def save_checkpoint(
     tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+        cpu = {k: storable(v) for k, v in tensors.items()}
         save_file(cpu, str(tmp / MODEL_FILE), metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
         header = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind,
                   "config": dict(config), "meta": dict(meta or {})}
@@ -236,7 +251,7 @@ def flatten_optimizer_state(optimizer: torch.optim.Optimizer) -> tuple[Dict[str,
     for idx, state in sd["state"].items():
         for key, value in state.items():
             if torch.is_tensor(value):
-                tensors[f"state.{idx}.{key}"] = value.detach().to("cpu").contiguous()
+                tensors[f"state.{idx}.{key}"] = storable(value)  # load_state_dict casts back to the param's dtype
             else:
                 scalars["state"].setdefault(str(idx), {})[key] = value
     return tensors, scalars

@@ -69,7 +69,9 @@ class DiffAdapterConfig:
     interface: str = "inside"  # "inside" | "outside_late" | "final_only"
     # --- numerics ----------------------------------------------------------------------------------------------
     dtype: str = "float32"  # dtype of the frozen backbone ("bfloat16" for the 8B model, "float64" in tests)
-    trainable_dtype: Optional[str] = None  # dtype of the trainable modules; None = same as `dtype`
+    # dtype of the trainable weights (and so of their AdamW state and the checkpoints). None = float32 master
+    # weights whatever the backbone (float64 with a float64 backbone); see `trainable_torch_dtype`
+    trainable_dtype: Optional[str] = None
     init_std: float = 0.02  # [1] std of the normal init of trainable linear/embedding weights
 
     def __post_init__(self) -> None:
@@ -115,7 +117,15 @@ class DiffAdapterConfig:
 
     @property
     def trainable_torch_dtype(self) -> torch.dtype:
-        return resolve_dtype(self.trainable_dtype or self.dtype)
+        """The trainable modules' dtype: `trainable_dtype`, else float32 (float64 under a float64 backbone).
+
+        A bf16 backbone does not make the trainable weights bf16: AdamW steps of ~lr on bf16 weights round away
+        (bf16 spacing at 1.0 is 7.8e-3), so the heads keep float32 master weights; the casts at the seams to the
+        frozen layers are in `DiffAdapterVLA` (docs/model.md, "Precision").
+        """
+        if self.trainable_dtype is not None:
+            return resolve_dtype(self.trainable_dtype)
+        return torch.float64 if self.torch_dtype == torch.float64 else torch.float32
 
     @property
     def exact_cache(self) -> bool:

@@ -1,8 +1,9 @@
 """Optimizer and learning-rate schedule of SFT: AdamW with linear warm-up then cosine decay to a floor.
 
-Paper (appendix, Training Protocol): AdamW, learning rate 1e-5, 500 warm-up steps, cosine decay to 1e-6.
-Weight decay and the Adam betas of SFT are not given; we use PyTorch's defaults for the betas (0.9, 0.999) and
-weight decay 1e-4 (the value the paper gives for RFT).
+Paper (appendix, Training Protocol), SFT: learning rate 1e-5, 500 warm-up steps, cosine decay to 1e-6. It names
+no optimiser, weight decay, betas or clipping for SFT; our choices: AdamW with PyTorch's betas (0.9, 0.999),
+weight decay 1e-4 and clipping at 1.0 (the decay and clip values the paper gives for RFT). The parameters given
+here are float32 master weights (`DiffAdapterConfig.trainable_torch_dtype`), so the AdamW moments are float32.
 """
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "<split>; missing ones are built)")
     d.add_argument("--cache-workers", type=int, default=1, help="processes for building missing scoring caches")
 
-    t = p.add_argument_group("optimisation (defaults: the paper)")
+    t = p.add_argument_group("optimisation (epochs, batch, lr, weight decay, clipping: the paper's RFT values)")
     t.add_argument("--epochs", type=int, default=10, help="passes over the training scenes (default: 10)")
     t.add_argument("--max-steps", type=int, help="stop after N optimizer steps (the LR cosine spans them)")
     t.add_argument("--scenes-per-step", type=int, default=8, help="scenes per optimizer step and rank; under "

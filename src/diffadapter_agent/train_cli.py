@@ -12,8 +12,11 @@ Examples:
         --backbone-dtype bfloat16 --num-late-layers 12 --batch-size 16 --global-batch 128 --out runs/sft-8b
 
 Re-running the same command continues from <out>/checkpoints/LATEST (use --no-resume to start over in a
-fresh --out). The paper's optimiser defaults are the CLI defaults: AdamW, lr 1e-5, 500 warm-up steps, cosine
-to 1e-6, weight decay 1e-4, gradient clipping at 1.
+fresh --out). Where the paper gives an SFT setting it is the CLI default: lr 1e-5, 500 warm-up steps, cosine
+decay to 1e-6, 80 epochs, 16 scenes per GPU, global batch 128. It gives no optimiser, weight decay or clipping
+for SFT; ours are AdamW (betas 0.9, 0.999), weight decay 1e-4 and gradient clipping at 1 (the decay and clip
+values the paper gives for RFT). The trainable weights and AdamW state are float32 whatever --backbone-dtype
+(docs/model.md, "Precision").
 """
 from __future__ import annotations
 
@@ -43,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     model = p.add_argument_group("model")
     model.add_argument("--backbone", default="tiny",
                        help="'tiny' (offline toy Qwen3-VL) or a local Qwen3-VL / Alpamayo-1.5 checkpoint path")
-    model.add_argument("--backbone-dtype", help="frozen VLM dtype: float32 (default) or bfloat16 (8B on GPU)")
+    model.add_argument("--backbone-dtype", help="frozen VLM dtype: float32 (default) or bfloat16 (8B on GPU); the "
+                                                "trainable weights stay float32")
     model.add_argument("--num-late-layers", type=int, help="K, late layers with DiffAdapters (default: 2 for "
                                                            "tiny, 12 otherwise)")
     model.add_argument("--model-arg", action="append", default=[], metavar="KEY=VALUE",
@@ -53,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--history-scale", type=float,
                        help="factor on the history x, y before the history encoder (default 1; the demo uses 0.1)")
     model.add_argument("--init-checkpoint", help="start from this checkpoint's weights (not a resume)")
-    opt = p.add_argument_group("optimisation (paper defaults)")
+    opt = p.add_argument_group("optimisation (lr schedule, epochs, batch: the paper's SFT values)")
     opt.add_argument("--epochs", type=int, default=80, help="epochs (default: %(default)s)")
     opt.add_argument("--max-steps", type=int, help="optimizer steps (overrides --epochs for the schedule length)")
     opt.add_argument("--max-minutes", type=float, help="stop (and save) after this much wall time")
@@ -64,8 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     opt.add_argument("--lr", type=float, default=1e-5, help="peak learning rate (default: %(default)s)")
     opt.add_argument("--min-lr", type=float, default=1e-6, help="cosine floor (default: %(default)s)")
     opt.add_argument("--warmup-steps", type=int, default=500, help="linear warm-up steps (default: %(default)s)")
-    opt.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default: %(default)s)")
-    opt.add_argument("--grad-clip", type=float, default=1.0, help="max gradient norm, 0 = off (default: %(default)s)")
+    opt.add_argument("--weight-decay", type=float, default=1e-4,
+                     help="AdamW weight decay (default: %(default)s; our choice, the paper gives none for SFT)")
+    opt.add_argument("--grad-clip", type=float, default=1.0,
+                     help="max gradient norm, 0 = off (default: %(default)s; our choice, the paper gives none for "
+                          "SFT)")
     opt.add_argument("--seed", type=int, default=0)
     mon = p.add_argument_group("monitoring and output")
     mon.add_argument("--out", default="runs/sft", help="run folder (default: %(default)s)")

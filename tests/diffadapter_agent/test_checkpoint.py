@@ -102,3 +102,26 @@ def test_latest_pointer_and_training_state_resume(tmp_path):
     assert state == {"step": 1, "epoch": 0}
     a, b = opt.state_dict()["state"], opt2.state_dict()["state"]
     assert a.keys() == b.keys() and all(torch.equal(a[k]["exp_avg"], b[k]["exp_avg"]) for k in a)
+
+
+def test_bf16_weights_and_optimizer_state_are_stored_as_float32_and_load_back_exactly(tmp_path):
+    module = TwoPart().to(torch.bfloat16)
+    params = [p for p in module.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-3)
+    module.head(torch.ones(2, 3, dtype=torch.bfloat16)).sum().backward()
+    opt.step()
+    path = save_checkpoint(tmp_path / "c", trainable_state_dict(module), kind="toy", config={}, optimizer=opt,
+                           trainer_state={"step": 1})
+    from safetensors.torch import load_file
+
+    stored = load_file(str(path / "model.safetensors"))
+    moments = {k: v for k, v in load_file(str(path / "optimizer.safetensors")).items() if "exp_avg" in k}
+    assert stored and all(v.dtype == torch.float32 for v in stored.values())
+    assert moments and all(v.dtype == torch.float32 for v in moments.values())
+    fresh = TwoPart().to(torch.bfloat16)
+    load_trainable_weights(fresh, load_checkpoint(path))
+    assert all(torch.equal(a, b) for a, b in zip(module.head.parameters(), fresh.head.parameters()))
+    opt2 = torch.optim.AdamW([p for p in fresh.parameters() if p.requires_grad], lr=1e-3)
+    load_training_state(path, opt2)
+    a, b = opt.state_dict()["state"], opt2.state_dict()["state"]
+    assert all(b[k]["exp_avg"].dtype == torch.bfloat16 and torch.equal(a[k]["exp_avg"], b[k]["exp_avg"]) for k in a)

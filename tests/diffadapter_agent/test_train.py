@@ -83,3 +83,67 @@ def test_cli_errors_are_one_line(world, tmp_path, capsys):
     path = tmp_path / "norm.json"
     assert train_main(["--data-root", str(world), "--write-normalization", str(path)]) == 0
     assert json.loads(path.read_text())["low"]
+
+
+def _agent_inputs(n):
+    """`n` NAVSIM-like agent inputs (random CAM_F0, straight history at different speeds)."""
+    import numpy as np
+    from types import SimpleNamespace as NS
+
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(n):
+        speed = 2.0 + 3.0 * k
+        statuses = [NS(ego_pose=np.array([-speed * 0.5 * (3 - i), 0.0, 0.0], np.float32),
+                       ego_velocity=np.array([speed, 0.0], np.float32), ego_acceleration=np.zeros(2, np.float32),
+                       driving_command=np.eye(4)[k % 4]) for i in range(4)]
+        image = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
+        out.append(NS(ego_statuses=statuses, cameras=[NS(cam_f0=NS(image=None))] * 3 + [NS(cam_f0=NS(image=image))],
+                      lidars=[]))
+    return out
+
+
+def _moved_share(trainable_dtype, steps=3):
+    """Share of trainable entries that change in `steps` SFT optimizer steps at lr 1e-5 over a bf16 backbone."""
+    from diffadapter_agent.agent import DiffAdapterAgent
+    from diffadapter_agent.diffusion import fit_pose_normalizer
+    from diffadapter_agent.optim import OptimConfig, build_optimizer
+
+    torch.manual_seed(0)
+    agent = DiffAdapterAgent(backbone_dtype="bfloat16", model={"trainable_dtype": trainable_dtype})
+    params = agent.trainable_parameters()
+    gen = torch.Generator().manual_seed(7)
+    with torch.no_grad():  # off the zero-initialised gates, as after the first hundred steps (every branch live)
+        for p in params:
+            p.add_((0.02 * torch.randn(p.shape, generator=gen)).to(p.dtype))
+    batch = agent.collate([agent.build_features(a) for a in _agent_inputs(4)])
+    target = torch.zeros(4, 8, 3)
+    target[..., 0] = torch.linspace(0.5, 4.0, 8) * torch.tensor([1.0, 2.0, 3.0, 4.0])[:, None]
+    agent.set_normalizer(fit_pose_normalizer(target + 0.1 * torch.randn(4, 8, 3, generator=gen)))
+    before = [p.detach().clone() for p in params]
+    # what `train` does per optimizer step: the paper's lr, our AdamW defaults, clipping at 1
+    ocfg = OptimConfig(lr=1e-5, min_lr=1e-5, warmup_steps=0, total_steps=steps)
+    optimizer = build_optimizer(params, ocfg)
+    agent.train()
+    for step in range(steps):
+        loss = agent.denoising_loss(batch, target, generator=torch.Generator().manual_seed(step))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, ocfg.grad_clip)
+        optimizer.step()
+    moved = sum(int((a != b).sum()) for a, b in zip(before, params))
+    state_dtypes = {s["exp_avg"].dtype for s in optimizer.state.values()}
+    return moved / sum(p.numel() for p in params), {p.dtype for p in params}, state_dtypes
+
+
+def test_bf16_backbone_trains_float32_heads_so_nearly_every_entry_moves():
+    """Issue 11: a bf16 backbone made the heads bf16, and AdamW steps of ~lr rounded away.
+
+    Measured on this setup (3 steps, lr 1e-5): float32 heads 99.9 % of the entries change (the rest: attention key
+    biases, which softmax ignores), bf16 heads (the old default, now only explicit) 7.8 %.
+    """
+    share, dtypes, moments = _moved_share(None)
+    assert dtypes == {torch.float32} and moments == {torch.float32}
+    assert share >= 0.99, f"only {100 * share:.2f} % of the trainable entries moved"
+    old, old_dtypes, _ = _moved_share("bfloat16")
+    assert old_dtypes == {torch.bfloat16} and old < 0.5  # the old behaviour under-trains: the test can tell
