@@ -420,7 +420,8 @@ class DiffAdapterAgent(AbstractAgent):
         expected = self.model.trainable_state_dict()
         check_state_dict(expected, ckpt.tensors, str(ckpt.path / "model.safetensors"))
         stored = ckpt.meta.get("backbone_fingerprint")
-        if stored is not None and stored != backbone_fingerprint(self.model.backbone):
+        if stored is not None and stored not in (backbone_fingerprint(self.model.backbone),
+                                                 backbone_fingerprint(self.model.backbone, legacy=True)):
             raise CheckpointError(f"{ckpt.path} was trained on a different backbone than "
                                   f"{self._setup['backbone']!r} (fingerprint mismatch)")
         self.model.load_trainable_state_dict({k: v.to(expected[k].dtype) for k, v in ckpt.tensors.items()})
@@ -485,14 +486,22 @@ def encode_pixels(pixel_values: torch.Tensor, image_processor: Any, channels: in
     return {"pixel_values": pv}
 
 
-def backbone_fingerprint(backbone: Any) -> str:
-    """Hash of a few frozen tensors: tells whether a checkpoint was trained on this very backbone."""
+def backbone_fingerprint(backbone: Any, *, legacy: bool = False) -> str:
+    """Hash of a few frozen tensors: tells whether a checkpoint was trained on this very backbone.
+
+    The values are hashed at bf16 precision, so the same weights loaded in float32, bf16 or float64 give the same
+    fingerprint (a head trained over a float32 backbone runs over its bf16 copy). `legacy=True`: the hash that
+    checkpoints written before this rule hold (values rounded to 4 decimals, which depends on the dtype).
+    """
     digest = hashlib.sha256()
     named = dict(backbone.named_parameters())
     for name in sorted(named)[:: max(1, len(named) // 8)][:8]:
-        values = named[name].detach().reshape(-1)[:1024].float().cpu().numpy()
+        values = named[name].detach().reshape(-1)[:1024]
         digest.update(name.encode())
-        digest.update(np.round(values, 4).tobytes())
+        if legacy:
+            digest.update(np.round(values.float().cpu().numpy(), 4).tobytes())
+        else:
+            digest.update(values.to(torch.bfloat16).float().cpu().numpy().tobytes())
     return digest.hexdigest()[:16]
 
 

@@ -152,3 +152,35 @@ def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(ag
     np.testing.assert_array_equal(fresh.compute_trajectories([_input()]), agent.compute_trajectories([_input()]))
     with pytest.raises(CheckpointError, match="ego_status_input"):
         DiffAdapterAgent(seed=3, model={"ego_status_input": True}).load_weights(path)
+
+
+def test_bf16_backbone_runs_float32_heads_close_to_the_float32_agent(agent, tmp_path):
+    """Issue 11: over a bf16 backbone the heads stay float32; a float32-trained checkpoint samples nearly the same."""
+    from diffadapter_agent.agent import backbone_fingerprint
+
+    live = DiffAdapterAgent(seed=3)  # the fixture's setup, with every branch live (off the zero-initialised gates)
+    live.set_normalizer(agent.normalizer)
+    gen = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for p in live.trainable_parameters():
+            p.add_(0.02 * torch.randn(p.shape, generator=gen))
+    path = live.save_checkpoint(tmp_path / "fp32")
+    bf16 = DiffAdapterAgent(checkpoint_path=str(path), seed=3, backbone_dtype="bfloat16")
+    bf16.initialize()
+    assert bf16.model.backbone.dtype == torch.bfloat16
+    assert {p.dtype for p in bf16.trainable_parameters()} == {torch.float32}
+    inputs = [_input(3.0, 1), _input(), _input(9.0, 2, (1, 0, 0, 0)), _input(12.0, 5, (0, 0, 1, 0))]
+    ref, got = live.compute_trajectories(inputs), bf16.compute_trajectories(inputs)
+    assert np.isfinite(got).all() and np.abs(ref).max() > 10.0  # metres: the scenes drive somewhere
+    # measured: <= 0.15 m in x, <= 0.003 m in y, <= 0.004 rad in heading over 4 scenes
+    np.testing.assert_allclose(got[..., :2], ref[..., :2], atol=0.5)
+    np.testing.assert_allclose(got[..., 2], ref[..., 2], atol=0.05)
+    # the backbone fingerprint ignores the dtype; checkpoints with the old (dtype-bound) fingerprint still load,
+    # a checkpoint of another backbone still does not
+    assert backbone_fingerprint(bf16.model.backbone) == backbone_fingerprint(live.model.backbone)
+    legacy = live.save_checkpoint(tmp_path / "legacy",
+                                  meta={"backbone_fingerprint": backbone_fingerprint(live.model.backbone, legacy=True)})
+    DiffAdapterAgent(checkpoint_path=str(legacy), seed=3).initialize()
+    other = live.save_checkpoint(tmp_path / "other", meta={"backbone_fingerprint": "0123456789abcdef"})
+    with pytest.raises(CheckpointError, match="fingerprint"):
+        DiffAdapterAgent(checkpoint_path=str(other), seed=3).initialize()
