@@ -28,6 +28,9 @@ Usage (CPU here; the same script on a GPU with --device cuda):
     python benchmarks/bench_model.py --quick                       # ~1-2 min on 2 cores
     python benchmarks/bench_model.py --out-md /tmp/bench.md        # full: tiny + mid, Lc 256/1024/2048
     python benchmarks/bench_model.py --device cuda --mid-layers 8 --mid-late 4 --reps 5
+    python benchmarks/bench_model.py --device cuda --dtype float32 --check-equality 1e-5   # fails loudly
+
+`benchmarks/gpu_check.sh` runs both on a GPU together with the training and evaluation CLIs.
 """
 
 from __future__ import annotations
@@ -346,6 +349,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-md", type=Path, help="also write the markdown tables here")
     p.add_argument("--out-json", type=Path, help="also write the raw figures here")
+    p.add_argument("--check-equality", type=float, metavar="TOL",
+                   help="exit 1 when (iii)'s trajectory differs from (i) or (ii) by more than TOL (the fp32 goal: "
+                        "1e-5)")
     args = p.parse_args(argv)
     if args.quick:
         args.lengths = [n for n in args.lengths if n <= 1024] or [256]
@@ -403,6 +409,14 @@ def main(argv: list[str] | None = None) -> int:
     worst = max((r.ratios()[2] for r in lat_rows), default=0.0)
     print(f"\nworst (iii) ratio {worst:.3f}x (goal <= 1.10x); "
           f"median {statistics.median([r.ratios()[2] for r in lat_rows]):.3f}x" if lat_rows else "")
+    if args.check_equality is not None:
+        bad = [f"{r.size} Lc={r.length}: {max(r.diff_no_cache, r.diff_paper_cache):.1e}" for r in lat_rows
+               if not max(r.diff_no_cache, r.diff_paper_cache) <= args.check_equality]
+        if bad:
+            print(f"bench_model: error: (iii) differs from (i)/(ii) by more than {args.check_equality:g}: "
+                  + "; ".join(bad), file=sys.stderr)
+            return 1
+        print(f"equality: (iii) = (i) = (ii) within {args.check_equality:g} in all {len(lat_rows)} rows")
     return 0
 
 
