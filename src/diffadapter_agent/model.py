@@ -99,8 +99,11 @@ def next_free_position(position_ids: torch.Tensor, valid: torch.Tensor) -> torch
 class DiffAdapterVLA(nn.Module):
     """The frozen backbone plus the trainable trajectory embedding, history encoder, DiffAdapters and readout.
 
-    The backbone is cast to `config.dtype` and the trainable modules to `config.trainable_torch_dtype`; load the
-    backbone in the configured dtype to avoid a full-size cast.
+    The backbone is cast to `config.dtype` and the trainable modules to `config.trainable_torch_dtype` (float32
+    master weights under a bf16 backbone); load the backbone in the configured dtype to avoid a full-size cast.
+    Casts at the seams (docs/model.md, "Precision"): trajectory tokens enter every frozen layer and the frozen
+    final norm in the backbone dtype, each trainable module casts what it reads to its own dtype; both paths make
+    the same casts, and autograd carries the gradient through them into the trainable weights.
     """
 
     def __init__(self, backbone: QwenVLBackbone, config: DiffAdapterConfig = DiffAdapterConfig()):

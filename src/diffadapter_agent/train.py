@@ -10,7 +10,8 @@ backbone and reads its shard of the data (`DistributedSampler`); trainable gradi
 all-reduce per optimizer step (flat buffer), so no `DistributedDataParallel` wrapper has to understand the
 model's two-stage forward. Only rank 0 writes checkpoints, metrics and plots.
 
-Precision: bf16 autocast on CUDA, plain fp32 on CPU. Outputs in `out`:
+Precision: the trainable weights and AdamW state are float32 whatever the backbone dtype; the loss runs under
+bf16 autocast on CUDA, without autocast on CPU (docs/model.md, "Precision"). Outputs in `out`:
 
     checkpoints/step_NNNNNN/, checkpoints/LATEST   (docs/checkpoint-format.md)
     metrics.jsonl       one JSON object per logged step (train loss, lr, val loss, val PDMS)
