@@ -22,10 +22,11 @@
 #
 # Environment: OUT (results folder; default ./gpu-check-out), GPU_CHECK_WORK (scratch; default
 # /tmp/gpu-check-<device>), GPU_CHECK_PYTHON (the interpreter whose torch is used; default python3).
-# Results in $OUT (flat, at most 7 files): gpu_check.log, summary.md, bench_{bf16,fp32}.{md,json}, eval_scores.csv.
+# Results in $OUT (flat, at most 7 files): gpu_check.log, summary.md, bench_{bfloat16,float32}.{md,json},
+# eval_scores.csv.
 set -uo pipefail
 
-usage() { sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; }
 
 DEVICE=cuda
 FETCH=0
@@ -61,7 +62,7 @@ exec > >(tee -a "$OUTDIR/gpu_check.log") 2>&1
 if [ "$DEVICE" = cuda ]; then
     BENCH_SIZES="tiny mid"; BENCH_LAYERS=8; BENCH_LATE=4; BENCH_REPS=5
     BENCH_LENGTHS_BF16="256 1024 2048"; BENCH_LENGTHS_FP32="256 1024"; BENCH_TRAIN_LEN=1024
-    WORLD_SCENES=64; WORLD_WORKERS=8; IMAGE=640x360
+    WORLD_SCENES=60; WORLD_WORKERS=8; IMAGE=320x180  # 320x180 fits the tiny processor unresized
     MID_LAYERS=6; MID_HIDDEN=4096; LATE=4
     SFT_SCENES=8; SFT_BATCH=4; RFT_SCENES=2; RFT_GROUP=8; EVAL_SCENES=20
 else  # dry run: every step at toy size
@@ -190,7 +191,7 @@ rm -rf "$WORLD" "$MID" "$WORK/sft" "$WORK/rft" "$WORK/eval" "$WORK/feature_cache
 step env - setup_env
 step bench-bf16 env bench bfloat16 "$BENCH_LENGTHS_BF16"
 step bench-fp32 env bench float32 "$BENCH_LENGTHS_FP32" --check-equality 1e-5
-step world env navsim-bridge synth --out "$WORLD" --scenes "$WORLD_SCENES" --test-fraction 0.4 \
+step world env navsim-bridge synth --out "$WORLD" --scenes "$WORLD_SCENES" --test-fraction 0.5 \
     --image-size "$IMAGE" --workers "$WORLD_WORKERS"
 step backbone env python "$REPO/benchmarks/mid_backbone.py" --out "$MID" --layers "$MID_LAYERS" \
     --hidden "$MID_HIDDEN" --dtype bfloat16

@@ -86,7 +86,8 @@ class DiffAdapterAgent(AbstractAgent):
         backbone: "tiny" (the offline toy Qwen3-VL, built from its seed) or a local path / hub id of a
             Qwen3-VL checkpoint (Cosmos-Reason2-8B) or an Alpamayo-1.5 checkpoint directory.
         backbone_dtype: dtype of the frozen VLM ("float32" default on CPU and for the tiny model, "bfloat16"
-            recommended for the 8B model on GPU).
+            recommended for the 8B model on GPU). The trainable heads stay float32 (`DiffAdapterConfig.
+            trainable_dtype`), so do their optimizer state and checkpoints.
         model: `DiffAdapterConfig` overrides (e.g. {"num_late_layers": 12}); default `DiffAdapterConfig.tiny()`
             for the tiny backbone and the paper's config otherwise.
         sampler: `SamplerConfig` fields (default: 5 deterministic x0-projection steps, as the paper).

@@ -7,7 +7,7 @@ _convert_: all
 checkpoint_path: null        # checkpoint directory or diffadapter-train run; fixes backbone + model settings
 backbone: tiny               # "tiny" (offline toy Qwen3-VL) or a local Cosmos-Reason2-8B / Alpamayo-1.5 path
 backbone_config: null        # Alpamayo-1.5 only, if its config.json names no vlm_name_or_path: Qwen3-VL config dir
-backbone_dtype: null         # null = float32; bfloat16 for the 8B model on GPU
+backbone_dtype: null         # null = float32; bfloat16 for the 8B model on GPU (trainable heads stay float32)
 model: null                  # DiffAdapterConfig overrides, e.g. {num_late_layers: 12}
 sampler: null                # SamplerConfig overrides, e.g. {num_steps: 5, method: x0_projection}
 device: cpu                  # where initialize() puts the model: cpu | cuda | cuda:N
