@@ -56,6 +56,7 @@ OUTDIR=${OUT:-$PWD/gpu-check-out}
 WORK=${GPU_CHECK_WORK:-/tmp/gpu-check-$DEVICE}
 VENV=$WORK/venv
 mkdir -p "$OUTDIR" "$WORK/logs" || { echo "gpu_check.sh: error: cannot create $OUTDIR or $WORK" >&2; exit 1; }
+: > "$OUTDIR/gpu_check.log"
 exec > >(tee -a "$OUTDIR/gpu_check.log") 2>&1
 
 # ------------------------------------------------------------------------------------------------- sizes
