@@ -172,7 +172,7 @@ def test_bf16_backbone_runs_float32_heads_close_to_the_float32_agent(agent, tmp_
     inputs = [_input(3.0, 1), _input(), _input(9.0, 2, (1, 0, 0, 0)), _input(12.0, 5, (0, 0, 1, 0))]
     ref, got = live.compute_trajectories(inputs), bf16.compute_trajectories(inputs)
     assert np.isfinite(got).all() and np.abs(ref).max() > 10.0  # metres: the scenes drive somewhere
-    # measured: <= 0.15 m in x, <= 0.003 m in y, <= 0.004 rad in heading over 4 scenes
+    # measured: <= 0.3 m in x (of ~40 m), <= 0.003 m in y, <= 0.004 rad in heading over 4 scenes
     np.testing.assert_allclose(got[..., :2], ref[..., :2], atol=0.5)
     np.testing.assert_allclose(got[..., 2], ref[..., 2], atol=0.05)
     # the backbone fingerprint ignores the dtype; checkpoints with the old (dtype-bound) fingerprint still load,
