@@ -1,6 +1,7 @@
 """Benchmark of the PDM scorer on the golden set (not a test: it prints figures and ratios).
 
     python benchmarks/bench_pdms.py [--golden DIR] [--repeat 3] [--json out.json]
+    python benchmarks/bench_pdms.py --end-to-end [--repeat 3] [--profile]
 
 Reports, on this machine and in this process:
 
@@ -13,6 +14,12 @@ Reports, on this machine and in this process:
   numpy or shapely are charged to the pdms function that called them), and the top entries;
 * the ratio against the official NAVSIM v1.1 scorer, whose per-token wall times (``time_s`` for ``pdm_score()``,
   ``build_time_s`` for building its objects) were measured on this machine and stored in ``scores.jsonl``.
+
+``--end-to-end`` instead times the whole ``pdms-score`` command, in this process, as a user runs it: the golden
+candidates written to a trajectory CSV (long form), the scenario file and that CSV read from disk, every scene
+scored, the result CSV, its problems report and run record written. It reports ms per scene (CPU time of this
+process and wall time) against the official scorer's call plus its object build, and with ``--profile`` the
+cProfile entries of one more run.
 
 Each timing is the best of ``--repeat`` passes (single-scene figures: best per scene, median over scenes), the
 pass least disturbed by other processes; all numbers come from one run, so ratios are comparable.
@@ -288,6 +295,76 @@ def report(figures: dict, official: dict) -> str:
     return "\n".join(lines)
 
 
+def bench_end_to_end(golden: Path, scenes: int | None, repeat: int, profile: bool, top: int,
+                     workdir: Path) -> dict:
+    """Best-of-``repeat`` CPU and wall time of ``pdms-score SCENES --trajectories CSV --out OUT`` (in process)."""
+    import contextlib
+    import io
+
+    from pdms.cli import main as pdms_score
+    from pdms.csv_io import write_trajectories
+
+    source = golden / "scenarios.jsonl.gz"
+    if scenes is not None:  # a subset: its own scenario file, so that only those scenes are read
+        source = workdir / "scenarios.jsonl.gz"
+        with gzip.open(golden / "scenarios.jsonl.gz", "rt") as src, gzip.open(source, "wt") as dst:
+            dst.writelines(itertools.islice(src, scenes))
+    _, scenarios, _ = load_golden(golden, scenes)
+    trajectories = workdir / "trajectories.csv"
+    write_trajectories(trajectories, {s.token: s.candidate for s in scenarios})
+    argv = [str(source), "--trajectories", str(trajectories), "--out", str(workdir / "results.csv"),
+            "--no-resume", "--no-progress"]
+
+    def once() -> tuple[float, float]:
+        start, start_cpu = time.perf_counter(), time.process_time()
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = pdms_score(argv)
+        cpu, wall = time.process_time() - start_cpu, time.perf_counter() - start
+        if code != 0:
+            raise RuntimeError(f"pdms-score exited with {code}")
+        return cpu, wall
+
+    once()  # imports and one-off set-up: not part of a run's per-scene cost
+    runs = [once() for _ in range(repeat)]
+    n = len(scenarios)
+    out = {"scenes": n, "e2e_cpu_ms": 1e3 * min(r[0] for r in runs) / n,
+           "e2e_wall_ms": 1e3 * min(r[1] for r in runs) / n, "command": "pdms-score " + " ".join(argv)}
+    if profile:
+        profiler = cProfile.Profile()
+        profiler.enable()
+        with contextlib.redirect_stdout(io.StringIO()):
+            pdms_score(argv)
+        profiler.disable()
+        stats = pstats.Stats(profiler)
+        by_cum = sorted(stats.stats.items(), key=lambda kv: kv[1][3], reverse=True)[:top]
+        by_self = sorted(stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
+        name = lambda f: f"{Path(f[0]).name}:{f[1]}({f[2]})"  # noqa: E731
+        out["profile_cumulative"] = [(name(f), st[1], st[3]) for f, st in by_cum]
+        out["profile_self"] = [(name(f), st[1], st[2]) for f, st in by_self]
+    return out
+
+
+def report_end_to_end(f: dict, official: dict, load: float, cpus: int) -> str:
+    ref = official["time_ms"] + official["build_ms"]
+    lines = [
+        f"pdms-score end to end on the golden set ({f['scenes']} scenes, {cpus} CPUs visible, load average "
+        f"{load:.1f} at the start, best of {f['repeat']} runs, one process)",
+        f"  command: {f['command']}",
+        "",
+        "| measurement | ms / scene | vs official `pdm_score()` + object build |",
+        "| --- | ---: | ---: |",
+        f"| official NAVSIM v1.1: `pdm_score()` {official['time_ms']:.2f} + build {official['build_ms']:.2f} "
+        f"(scores.jsonl, wall) | {ref:.2f} | 1× |",
+        f"| `pdms-score`, CPU time of the process | {f['e2e_cpu_ms']:.2f} | {ref / f['e2e_cpu_ms']:.1f}× |",
+        f"| `pdms-score`, wall time | {f['e2e_wall_ms']:.2f} | {ref / f['e2e_wall_ms']:.1f}× |",
+    ]
+    for key, label, col in (("profile_cumulative", "cumulative", "cum"), ("profile_self", "self", "self")):
+        if key in f:
+            lines.append(f"top cProfile entries by {label} time (one run, profiler overhead included):")
+            lines += [f"  {name:<60} {calls:>8} calls {1e3 * t:9.1f} ms {col}" for name, calls, t in f[key]]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--golden", type=Path, default=DEFAULT_GOLDEN if DEFAULT_GOLDEN.exists()
@@ -301,9 +378,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worker-copies", type=int, default=4, help="golden set copies for the worker test")
     parser.add_argument("--top", type=int, default=12, help="cProfile entries to list")
     parser.add_argument("--json", type=Path, help="also write the figures as JSON")
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="time the whole pdms-score command (files read and written) instead")
+    parser.add_argument("--profile", action="store_true", help="with --end-to-end: cProfile one more run")
     args = parser.parse_args(argv)
     global _clock
     _clock = CLOCKS[args.clock]
+
+    if args.end_to_end:
+        import tempfile
+
+        with open(args.golden / "scores.jsonl") as handle:
+            official_lines = [json.loads(line) for line in itertools.islice(handle, args.scenes)]
+        official = {"time_ms": 1e3 * float(np.mean([o["time_s"] for o in official_lines])),
+                    "build_ms": 1e3 * float(np.mean([o["build_time_s"] for o in official_lines]))}
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        with tempfile.TemporaryDirectory(prefix="bench_pdms_") as tmp:
+            figures = bench_end_to_end(args.golden, args.scenes, args.repeat, args.profile, args.top, Path(tmp))
+        figures.update(repeat=args.repeat, load=load, cpus=cpus)
+        print(report_end_to_end(figures, official, load, cpus))
+        if args.json:
+            args.json.write_text(json.dumps({"figures": figures, "official": official}, indent=1))
+        return 0
 
     raw, scenarios, official_lines = load_golden(args.golden, args.scenes)
     official = {"time_ms": 1e3 * float(np.mean([o["time_s"] for o in official_lines])),

@@ -16,8 +16,10 @@ import gzip
 import json
 import math
 import os
+import zlib
 from dataclasses import dataclass, replace
 from functools import cached_property
+from itertools import chain
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 
@@ -127,6 +129,12 @@ class Observation:
     def from_frames(cls, frames: Sequence[Sequence[dict]], where: str = "observation", token: str = "?",
                     interval_s: float = 0.1, collided_track_ids: Iterable[str] = ()) -> "Observation":
         """Build from per-frame lists of ``{token, type, pose, size, velocity?}`` dicts (interchange form)."""
+        fast = _observation_columns(frames)
+        if fast is not None:  # well-formed input: checked in bulk; otherwise the loop below finds the problem
+            frame_idx, tokens, types, poses, sizes, velocities = fast
+            return cls(num_frames=len(frames), frame=frame_idx, tokens=tokens, types=types, poses=poses,
+                       sizes=sizes, velocities=velocities, interval_s=interval_s,
+                       collided_track_ids=tuple(collided_track_ids))
         frame_idx, tokens, types, poses, sizes, velocities = [], [], [], [], [], []
         for f, objects in enumerate(frames):
             if not isinstance(objects, (list, tuple)):
@@ -263,13 +271,81 @@ def _string(value: Any, where: str, token: str) -> str:
 
 def _number(value: Any, where: str, token: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"scenario {token}: {where} must be a number, got {value!r}")
-    value = float(value)
+        raise ScenarioError(f"scenario {token}: {where} must be a number, got {_short(value)}")
+    try:
+        value = float(value)
+    except OverflowError:  # an integer literal beyond the float range
+        raise ScenarioError(f"scenario {token}: {where} is too large for a float64") from None
     if math.isnan(value):
         raise ScenarioError(f"scenario {token}: {where} is NaN")
     if math.isinf(value):
         raise ScenarioError(f"scenario {token}: {where} is Inf")
     return value
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr of a value for an error message, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# Element types the bulk checks accept without looking further: exactly what _number accepts (bool is not).
+_NUMBER_TYPES = frozenset({float, int, np.float64})
+
+
+def _finite_rows(rows: Any, width: int) -> np.ndarray | None:
+    """(n, width) float64 array of a list of ``width``-number rows, or None unless every element is a finite
+    int / float (the callers then walk the rows one by one to name the offending element)."""
+    if isinstance(rows, np.ndarray):
+        ok = rows.dtype == np.float64 and rows.ndim == 2 and rows.shape[1] == width
+        return rows.astype(np.float64) if ok and np.isfinite(rows).all() else None
+    try:
+        if not ({list, tuple}.issuperset(map(type, rows)) and {width}.issuperset(map(len, rows))):
+            return None
+    except TypeError:
+        return None
+    flat = list(chain.from_iterable(rows))
+    if not _NUMBER_TYPES.issuperset(map(type, flat)):
+        return None  # e.g. strings, which numpy would convert, or booleans
+    try:
+        arr = np.array(flat, dtype=np.float64).reshape(-1, width)
+    except OverflowError:  # an integer beyond the float range
+        return None
+    return arr if np.isfinite(arr).all() else None
+
+
+def _observation_columns(frames: Any) -> tuple | None:
+    """Observation rows of well-formed interchange frames, checked in bulk (about 10x faster than one object
+    at a time); None if anything is unusual, so that the caller's per-object loop reports it."""
+    if not isinstance(frames, (list, tuple)) or not {list, tuple}.issuperset(map(type, frames)):
+        return None
+    counts = [len(objects) for objects in frames]
+    objects = list(chain.from_iterable(frames))
+    if not {dict}.issuperset(map(type, objects)):
+        return None
+    try:
+        tokens = [o["token"] for o in objects]
+        types = [o["type"] for o in objects]
+        poses = [o["pose"] for o in objects]
+        sizes = [o["size"] for o in objects]
+        velocities = [o.get("velocity") for o in objects]
+        if not ({str}.issuperset(map(type, tokens)) and OBJECT_TYPES.issuperset(types)):
+            return None
+        sizes = [[*size, 0.0] if type(size) in (list, tuple) and len(size) == 2 else size for size in sizes]
+    except (KeyError, TypeError):
+        return None
+    start = 0
+    for count in counts:  # a token twice in one frame
+        if len(set(tokens[start : start + count])) != count:
+            return None
+        start += count
+    zero = [0.0, 0.0]
+    arrays = (_finite_rows(poses, 3), _finite_rows(sizes, 3),
+              _finite_rows([zero if v is None else v for v in velocities], 2))
+    if any(a is None for a in arrays):
+        return None
+    frame = np.repeat(np.arange(len(frames), dtype=np.int64), counts)
+    return (frame, tuple(tokens), tuple(types), *arrays)
 
 
 def _vector(value: Any, length: int, where: str, token: str) -> list[float]:
@@ -288,12 +364,8 @@ def _matrix(value: Any, width: int, where: str, token: str, length: int | None =
         raise ScenarioError(f"scenario {token}: {where} must have {length} entries, got {len(value)}")
     if len(value) < min_length:
         raise ScenarioError(f"scenario {token}: {where} must have at least {min_length} entries, got {len(value)}")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-        ok = arr.ndim == 2 and arr.shape[1] == width and np.isfinite(arr).all()
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:  # slow path: find the offending element for the message
+    arr = _finite_rows(value, width)
+    if arr is None:  # slow path: find the offending element for the message
         rows = [_vector(row, width, f"{where}[{i}]", token) for i, row in enumerate(value)]
         arr = np.asarray(rows, dtype=np.float64).reshape(-1, width)
     return arr
@@ -339,9 +411,42 @@ def _ego_from_dict(e: Any, token: str) -> EgoState:
     return EgoState(timestamp_us=ts, **vectors, **optional)
 
 
+def _map_fast(raw_map: list) -> tuple[MapObject, ...] | None:
+    """Map objects of a well-formed map (plain ``polygon`` shells) built with one bulk shapely call; None if
+    anything is unusual, so that the caller's per-object loop reports it."""
+    if not {dict}.issuperset(map(type, raw_map)):
+        return None
+    try:
+        if any("holes" in m or "wkt" in m for m in raw_map):
+            return None
+        tokens = [m["token"] for m in raw_map]
+        types = [m["type"] for m in raw_map]
+        shells = [m["polygon"] for m in raw_map]
+        if not ({str}.issuperset(map(type, tokens)) and {str}.issuperset(map(type, types))
+                and {list}.issuperset(map(type, shells))):
+            return None
+    except KeyError:
+        return None
+    counts = [len(shell) for shell in shells]
+    if len(set(tokens)) != len(tokens) or (counts and min(counts) < 3):
+        return None
+    coords = _finite_rows(list(chain.from_iterable(shells)), 2)
+    if coords is None:
+        return None
+    try:  # the same construction as shapely.Polygon(shell): a linear ring (closed if open), then the polygon
+        rings = shapely.linearrings(coords, indices=np.repeat(np.arange(len(shells)), counts))
+        polygons = shapely.polygons(rings)
+    except (ValueError, shapely.errors.GEOSException):
+        return None
+    return tuple(MapObject(t, k, p) for t, k, p in zip(tokens, types, polygons.tolist()))
+
+
 def _map_from_list(raw_map: Any, token: str) -> tuple[MapObject, ...]:
     if not isinstance(raw_map, list):
         raise ScenarioError(f"scenario {token}: map must be a list")
+    fast = _map_fast(raw_map)
+    if fast is not None:
+        return fast
     objects, seen = [], set()
     for i, m in enumerate(raw_map):
         where = f"map[{i}]"
@@ -399,7 +504,7 @@ def scene_from_dict(d: dict) -> Scene:
         map_objects=_map_from_list(_field(d, "map", "", token), token),
         observation=_observation_from_dict(_field(d, "observation", "", token), token),
         reference_interval_s=ref_interval,
-        red_lights=None if red is None else tuple(tuple(str(x) for x in f) for f in red),
+        red_lights=None if red is None else tuple(tuple(map(str, f)) for f in red),
         meta=d.get("meta") if isinstance(d.get("meta"), dict) else None,
     )
 
