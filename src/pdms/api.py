@@ -26,7 +26,7 @@ from .metrics import (
     time_to_collision_within_bound,
 )
 from .rollout import simulate as _simulate
-from .scenario import CANDIDATE_POSES, Scenario, Scene, ScenarioError
+from .scenario import CANDIDATE_POSES, Scenario, Scene, ScenarioError, build_lookups
 
 COLUMNS = (
     "token",
@@ -261,6 +261,7 @@ def score_batch(
     def flush() -> None:
         if not pending:
             return
+        build_lookups([scene for scene, _ in pending])
         states = simulate(np.concatenate(inits, axis=0), np.concatenate(poses, axis=0), config)
         start = 0
         group: list[tuple[Scene, int]] = []

@@ -101,22 +101,36 @@ class MapIndex:
 
     @classmethod
     def build(cls, objects: Sequence["MapObject"], route_lane_ids: Sequence[str]) -> "MapIndex":
-        route = set(route_lane_ids)
+        return cls.build_many([(objects, route_lane_ids)])[0]
+
+    @classmethod
+    def build_many(cls, maps: Sequence[tuple[Sequence["MapObject"], Sequence[str]]]) -> list["MapIndex"]:
+        """One index per (map objects, route lane ids), computed with one set of bulk calls for all of them
+        (every quantity is per polygon, so the values equal separate builds)."""
+        if not maps:
+            return []
+        counts = np.array([len(objects) for objects, _ in maps], dtype=np.int64)
+        objects = [m for objs, _ in maps for m in objs]
         types = [m.type for m in objects]
         lane = np.array([t in LANE_TYPES for t in types], dtype=bool)
-        polygons = np.array([m.polygon for m in objects], dtype=object)
+        on_route = np.array([m.token in route for objs, ids in maps for route in (set(ids),) for m in objs],
+                            dtype=bool)
+        polygons = np.empty(len(objects), dtype=object)
+        polygons[:] = [m.polygon for m in objects]
         shapely.prepare(polygons)
-        return cls(
+        columns = dict(
             polygons=polygons,
             bounds=shapely.bounds(polygons).reshape(-1, 4),
             drivable=np.array([t in DRIVABLE_TYPES for t in types], dtype=bool),
             lane=lane,
-            on_route=lane & np.array([m.token in route for m in objects], dtype=bool),
+            on_route=lane & on_route,
             intersection=np.array([t == "INTERSECTION" for t in types], dtype=bool),
-            offsets=np.zeros(1, dtype=np.int64),
-            counts=np.array([len(objects)], dtype=np.int64),
             **_enclosing_quads(polygons),
         )
+        ends = np.cumsum(counts)
+        return [cls(offsets=np.zeros(1, dtype=np.int64), counts=counts[s : s + 1],
+                    **{name: value[e - n : e] for name, value in columns.items()})
+                for s, (n, e) in enumerate(zip(counts, ends))]
 
     @classmethod
     def merge(cls, indices: Sequence["MapIndex"]) -> "MapIndex":
@@ -345,10 +359,34 @@ class ObjectTable:
 
     @classmethod
     def build(cls, obs: "Observation") -> "ObjectTable":
-        num_rows = len(obs.tokens)
-        coords = box_coords(obs.poses[:, :2], obs.poses[:, 2], obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0)
+        return cls.build_many([obs])[0]
+
+    @classmethod
+    def build_many(cls, observations: Sequence["Observation"]) -> list["ObjectTable"]:
+        """One table per observation; the row geometry of all of them is computed with one set of bulk calls
+        (it is per row, so the values equal separate builds)."""
+        if not observations:
+            return []
+        rows = np.array([len(obs.tokens) for obs in observations], dtype=np.int64)
+        poses = np.concatenate([obs.poses for obs in observations]).reshape(-1, 3)
+        sizes = np.concatenate([obs.sizes for obs in observations]).reshape(-1, 3)
+        num_rows = len(poses)
+        coords = box_coords(poses[:, :2], poses[:, 2], sizes[:, 0] / 2.0, sizes[:, 1] / 2.0)
         ring = closed_ring(coords.reshape(num_rows, 5, 2))
         polygons = shapely.polygons(ring) if num_rows else np.empty(0, dtype=object)
+        bounds = np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0))
+        boxes = np.stack([poses[:, 0], poses[:, 1], np.cos(poses[:, 2]), np.sin(poses[:, 2]),
+                          sizes[:, 0] / 2.0, sizes[:, 1] / 2.0]).reshape(6, num_rows)
+        ends = np.cumsum(rows)
+        return [cls._from_rows(obs, polygons[e - n : e], np.ascontiguousarray(bounds[:, e - n : e]),
+                               np.ascontiguousarray(boxes[:, e - n : e]))
+                for obs, n, e in zip(observations, rows, ends)]
+
+    @classmethod
+    def _from_rows(cls, obs: "Observation", polygons: np.ndarray, bounds: np.ndarray,
+                   boxes: np.ndarray) -> "ObjectTable":
+        """The table of one observation given its rows' polygons (K,), bounds (4, K) and boxes (6, K)."""
+        num_rows = len(obs.tokens)
         uid_of: dict[str, int] = {}
         first_rows: list[int] = []
         uid = np.empty(num_rows, dtype=np.int64)
@@ -367,9 +405,8 @@ class ObjectTable:
         frame_rows[obs.frame[order], slot] = order
         return cls(
             polygons=polygons,
-            bounds=np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0)),
-            boxes=np.stack([obs.poses[:, 0], obs.poses[:, 1], np.cos(obs.poses[:, 2]), np.sin(obs.poses[:, 2]),
-                            obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0]).reshape(6, num_rows),
+            bounds=bounds,
+            boxes=boxes,
             uid=uid,
             usable=usable,
             frame_rows=frame_rows,

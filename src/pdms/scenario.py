@@ -236,6 +236,21 @@ class Scene:
         return replace(self, observation=observation)
 
 
+def build_lookups(scenes: Sequence[Scene]) -> None:
+    """Compute the cached map indices and object tables of many scenes together (bulk numpy / shapely calls
+    instead of a few dozen small ones per scene); what a scene has already is kept. The values equal those
+    built one scene at a time, on first use."""
+    from .geometry import MapIndex, ObjectTable
+
+    todo = [s for s in scenes if "map_index" not in s.__dict__]
+    for scene, index in zip(todo, MapIndex.build_many([(s.map_objects, s.route_lane_ids) for s in todo])):
+        scene.__dict__["map_index"] = index  # what functools.cached_property stores
+    observations = list({id(s.observation): s.observation for s in scenes
+                         if "table" not in s.observation.__dict__}.values())
+    for obs, table in zip(observations, ObjectTable.build_many(observations)):
+        obs.__dict__["table"] = table
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A scene and, optionally, the candidate trajectory (8, 3) to score, ego frame, 0.5 s apart."""
