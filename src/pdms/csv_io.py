@@ -29,6 +29,7 @@ import math
 import os
 import re
 import tempfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Mapping, Sequence
@@ -167,8 +168,16 @@ def read_trajectories(path: str | os.PathLike) -> TrajectorySet:
             reader = csv.reader(handle)
             # Each record keeps the physical line it ends on (header = line 1), for messages.
             rows = [row + [str(reader.line_num)] for row in reader if any(f.strip() for f in row)]
-    except (OSError, UnicodeDecodeError, csv.Error, EOFError) as exc:
-        raise TrajectoryCSVError(f"{path}: cannot read trajectory file ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise TrajectoryCSVError(f"{path}: trajectory file is not UTF-8 text ({exc.reason} at byte {exc.start})"
+                                 ) from None
+    except zlib.error as exc:
+        raise TrajectoryCSVError(f"{path}: cannot read trajectory file (corrupt gzip data: {exc})") from None
+    except EOFError:
+        raise TrajectoryCSVError(f"{path}: cannot read trajectory file (the gzip stream ends early)") from None
+    except (OSError, csv.Error) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise TrajectoryCSVError(f"{path}: cannot read trajectory file ({reason})") from None
     if not rows:
         raise TrajectoryCSVError(f"{path}: trajectory file is empty (no header)")
     header = rows[0][:-1]

@@ -88,7 +88,7 @@ class MapIndex:
     polygons of their own scene.
     """
 
-    polygons: np.ndarray  # (M,) shapely polygons (prepared)
+    polygons: np.ndarray  # (M,) shapely polygons (prepared for GEOS on first query)
     bounds: np.ndarray  # (M, 4)
     drivable: np.ndarray  # (M,) bool: ROADBLOCK, INTERSECTION, DRIVABLE_AREA, CARPARK_AREA
     lane: np.ndarray  # (M,) bool: LANE, LANE_CONNECTOR
@@ -116,8 +116,7 @@ class MapIndex:
         on_route = np.array([m.token in route for objs, ids in maps for route in (set(ids),) for m in objs],
                             dtype=bool)
         polygons = np.empty(len(objects), dtype=object)
-        polygons[:] = [m.polygon for m in objects]
-        shapely.prepare(polygons)
+        polygons[:] = [m.polygon for m in objects]  # prepared for GEOS when first queried (_contains_xy)
         columns = dict(
             polygons=polygons,
             bounds=shapely.bounds(polygons).reshape(-1, 4),
@@ -164,8 +163,15 @@ class MapIndex:
         x, y = points[:, 0:1], points[:, 1:2]
         b = self.bounds
         pi, mi = np.nonzero((x >= b[:, 0]) & (x <= b[:, 2]) & (y >= b[:, 1]) & (y <= b[:, 3]))
-        inside[pi, mi] = shapely.contains_xy(self.polygons[mi], points[pi, 0], points[pi, 1])
+        inside[pi, mi] = _contains_xy(self.polygons[mi], points[pi, 0], points[pi, 1])
         return inside
+
+
+def _contains_xy(polygons: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """GEOS strict containment, polygons prepared on first use (preparing is kept on the geometry object, and
+    only the polygons that reach GEOS need it; the answer is the same prepared or not)."""
+    shapely.prepare(polygons)
+    return shapely.contains_xy(polygons, x, y)
 
 
 HALF_PLANE_TOLERANCE = 1e-6  # [m] closer to an edge line than this: decided by GEOS
@@ -246,7 +252,7 @@ def _points_in_map(index: MapIndex, points: np.ndarray, polys: np.ndarray) -> np
     inside = index.exact_quad[polys] & (lowest > HALF_PLANE_TOLERANCE)
     unsure = np.flatnonzero(~outside & ~inside)
     if len(unsure):
-        inside[unsure] = shapely.contains_xy(index.polygons[polys[unsure]], points[unsure, 0], points[unsure, 1])
+        inside[unsure] = _contains_xy(index.polygons[polys[unsure]], points[unsure, 0], points[unsure, 1])
     return inside
 
 
@@ -332,7 +338,7 @@ class ObjectTable:
     frame_offset[s] + num_frames[s] - 1`` of ``frame_rows``; unique-object ids are global.
     """
 
-    polygons: np.ndarray  # (K,) shapely polygons of the rows
+    rings: np.ndarray  # (K, 5, 2) closed box rings of the rows (FL, RL, RR, FR, FL)
     bounds: np.ndarray  # (4, K) xmin, ymin, xmax, ymax
     boxes: np.ndarray  # (6, K) centre x, y, cos h, sin h, half length, half width
     uid: np.ndarray  # (K,) unique-object id of each row
@@ -342,6 +348,15 @@ class ObjectTable:
     num_frames: np.ndarray  # (S,) frames of each scene
     unique_is_agent: np.ndarray  # (U,) bool: first occurrence is a vehicle / pedestrian / bicycle
     unique_speed: np.ndarray  # (U,) |velocity| of the first occurrence [m/s]
+
+    def polygons_of(self, rows: np.ndarray) -> np.ndarray:
+        """Shapely polygons of ``rows`` (only the few rows whose contacts need GEOS are ever built)."""
+        return shapely.polygons(self.rings[rows]) if len(rows) else np.empty(0, dtype=object)
+
+    @cached_property
+    def polygons(self) -> np.ndarray:
+        """(K,) shapely polygons of all rows (built on first use)."""
+        return self.polygons_of(np.arange(len(self.uid)))
 
     @cached_property
     def frame_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -373,19 +388,18 @@ class ObjectTable:
         num_rows = len(poses)
         coords = box_coords(poses[:, :2], poses[:, 2], sizes[:, 0] / 2.0, sizes[:, 1] / 2.0)
         ring = closed_ring(coords.reshape(num_rows, 5, 2))
-        polygons = shapely.polygons(ring) if num_rows else np.empty(0, dtype=object)
         bounds = np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0))
         boxes = np.stack([poses[:, 0], poses[:, 1], np.cos(poses[:, 2]), np.sin(poses[:, 2]),
                           sizes[:, 0] / 2.0, sizes[:, 1] / 2.0]).reshape(6, num_rows)
         ends = np.cumsum(rows)
-        return [cls._from_rows(obs, polygons[e - n : e], np.ascontiguousarray(bounds[:, e - n : e]),
+        return [cls._from_rows(obs, ring[e - n : e], np.ascontiguousarray(bounds[:, e - n : e]),
                                np.ascontiguousarray(boxes[:, e - n : e]))
                 for obs, n, e in zip(observations, rows, ends)]
 
     @classmethod
-    def _from_rows(cls, obs: "Observation", polygons: np.ndarray, bounds: np.ndarray,
+    def _from_rows(cls, obs: "Observation", rings: np.ndarray, bounds: np.ndarray,
                    boxes: np.ndarray) -> "ObjectTable":
-        """The table of one observation given its rows' polygons (K,), bounds (4, K) and boxes (6, K)."""
+        """The table of one observation given its rows' rings (K, 5, 2), bounds (4, K) and boxes (6, K)."""
         num_rows = len(obs.tokens)
         uid_of: dict[str, int] = {}
         first_rows: list[int] = []
@@ -404,7 +418,7 @@ class ObjectTable:
         slot = np.arange(num_rows) - np.repeat(np.cumsum(counts) - counts, counts)
         frame_rows[obs.frame[order], slot] = order
         return cls(
-            polygons=polygons,
+            rings=rings,
             bounds=bounds,
             boxes=boxes,
             uid=uid,
@@ -433,7 +447,7 @@ class ObjectTable:
             frame_rows[start : start + f, :r] = np.where(t.frame_rows >= 0, t.frame_rows + off, -1)
             start += f
         return cls(
-            polygons=np.concatenate([t.polygons for t in tables]),
+            rings=np.concatenate([t.rings for t in tables]).reshape(-1, 5, 2),
             bounds=np.concatenate([t.bounds for t in tables], axis=1),
             boxes=np.concatenate([t.boxes for t in tables], axis=1),
             uid=np.concatenate([t.uid + off for t, off in zip(tables, uid_off)]),
@@ -499,7 +513,7 @@ def overlap_pairs(
     if len(unsure):
         used, inverse = np.unique(fi[unsure], return_inverse=True)
         ego_polys = shapely.polygons(rings_of(used))
-        hit[unsure] = shapely.intersects(ego_polys[inverse], table.polygons[ri[unsure]])
+        hit[unsure] = shapely.intersects(ego_polys[inverse], table.polygons_of(ri[unsure]))
     return fi[hit], ri[hit]
 
 

@@ -57,7 +57,7 @@ def no_at_fault_collisions(
     state = states[p, t]
     ego_stopped = np.hypot(state[:, 3], state[:, 4]) <= cfg.collision_stopped_speed_threshold
     track_stopped = ~table.unique_is_agent[u] | (table.unique_speed[u] <= cfg.collision_stopped_speed_threshold)
-    polys = table.polygons[r]
+    polys = table.polygons_of(r)
     centroids = shapely.get_coordinates(shapely.centroid(polys))
     behind = relative_angle(state[:, :3], centroids) > np.deg2rad(cfg.behind_angle_deg)
     bumper = shapely.linestrings(np.stack([coords[p, t, FRONT_LEFT], coords[p, t, FRONT_RIGHT]], axis=1))

@@ -72,7 +72,7 @@ def time_to_collision_within_bound(
     p, t, r = p[first], t[first], rows[first]
 
     rear_axle = states[p, t, :3]
-    centroids = shapely.get_coordinates(shapely.centroid(table.polygons[r]))
+    centroids = shapely.get_coordinates(shapely.centroid(table.polygons_of(r)))
     angle = relative_angle(rear_axle, centroids)
     ahead = angle < np.deg2rad(cfg.ahead_angle_deg)
     behind = angle > np.deg2rad(cfg.behind_angle_deg)
