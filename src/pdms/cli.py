@@ -33,7 +33,8 @@ import numpy as np
 from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, invalid_row,
                          read_results_csv, read_trajectories)
 from pdms.parallel import (IncrementalResults, ResumeError, ScoreItem, ScoringAborted, check_resume,
-                           fingerprint, iter_scores, mean_metrics, resolve_workers, write_fingerprint)
+                           fingerprint, iter_scores, mean_metrics, resolve_workers, run_record_path,
+                           write_fingerprint)
 
 PROBLEM_KINDS = {
     "unknown_token": "trajectory for an unknown token (no row)",
@@ -109,6 +110,10 @@ def load_scenes(paths: Sequence[str], loader: Callable[[str], Sequence[Any]]) ->
         except (ValueError, OSError, KeyError, TypeError) as exc:
             text = str(exc)
             raise CLIError(text if str(Path(path)) in text else f"{path}: cannot load scenes ({text})") from exc
+        except RecursionError:
+            raise CLIError(f"{path}: cannot load scenes (nested too deeply)") from None
+        except Exception as exc:  # a custom --loader may raise anything: still one line, no traceback
+            raise CLIError(f"{path}: the scene loader raised {type(exc).__name__}: {exc}") from exc
         for scenario in scenarios:
             token = scenario_token(scenario)
             if token == AVERAGE_TOKEN:
@@ -316,16 +321,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_paths(args: argparse.Namespace, out: Path) -> None:
+    """Refuse outputs that are folders or that would overwrite an input."""
+    written = (out, problems_path(out), run_record_path(out))
+    if out.is_dir():
+        raise CLIError(f"--out {out} is a directory; give a file name such as {out / 'results.csv'}")
+    targets = {p.resolve(): p for p in written}
+    if args.trajectories:
+        trajectories = Path(args.trajectories)
+        if trajectories.is_dir():
+            raise CLIError(f"--trajectories {trajectories} is a directory, expected a .csv or .csv.gz file")
+        if trajectories.resolve() in targets:
+            raise CLIError(f"--out {out} would overwrite the trajectory file {args.trajectories}")
+    for scene in args.scenes:
+        if Path(scene).resolve() in targets:
+            raise CLIError(f"--out {out} would overwrite the scene file {scene}")
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     report = problems_path(out)
     if args.workers < 0:
         raise CLIError(f"--workers must be >= 0, got {args.workers}")
     workers = resolve_workers(args.workers)
-    if args.trajectories and Path(args.trajectories).resolve() in {p.resolve() for p in (out, report)}:
-        raise CLIError(f"--out {out} would overwrite the trajectory file {args.trajectories}")
+    check_paths(args, out)
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if not (math.isfinite(args.flush_every) and args.flush_every >= 0):
+        raise CLIError(f"--flush-every must be a finite number of seconds >= 0, got {args.flush_every}")
+    if args.show_problems < 0:
+        raise CLIError(f"--show-problems must be >= 0, got {args.show_problems}")
     config = build_config(args)
     trajectories = read_trajectories(args.trajectories) if args.trajectories else None
     scenes = load_scenes(args.scenes, load_loader(args.loader))
@@ -334,7 +359,11 @@ def run(args: argparse.Namespace) -> int:
     stamp = fingerprint(args.scenes, plan.order, args.trajectories, config, args.loader)
     existing = []
     if check_resume(out, stamp, args.resume):
-        existing = read_results_csv(out)
+        try:
+            existing = read_results_csv(out)
+        except TrajectoryCSVError as exc:
+            raise CLIError(f"cannot resume: {exc}; repair or remove it, or pass --no-resume to score all again"
+                           ) from None
         print(f"pdms-score: resuming {out}: keeping {len(existing)} rows (--no-resume to score all again)",
               file=sys.stderr)
     done = {row["token"] for row in existing}

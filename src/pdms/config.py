@@ -14,7 +14,8 @@ All defaults reproduce NAVSIM v1.1 (``PDMScorerConfig``, ``BatchLQRTracker``,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields, is_dataclass
 
 import numpy as np
 
@@ -123,11 +124,32 @@ class PDMSConfig:
     bicycle: BicycleConfig = BicycleConfig()
 
     def __post_init__(self) -> None:
+        _check_finite(self, "PDMSConfig")
         weights = (self.progress_weight, self.ttc_weight, self.comfort_weight, self.driving_direction_weight)
         if any(w < 0 for w in weights) or sum(weights) <= 0:
             raise ValueError(f"PDMSConfig: weights must be >= 0 with a positive sum, got {weights}")
         if self.num_poses != 40 or abs(self.interval_s - 0.1) > 1e-12:
             raise ValueError("PDMSConfig: only the v1.1 sampling (40 steps of 0.1 s) is supported")
+        horizon_s = self.num_poses * self.interval_s
+        ranges = {  # field -> (low, high), both inclusive
+            "driving_direction_horizon": (0.0, horizon_s),
+            "driving_direction_compliance_threshold": (0.0, math.inf),
+            "driving_direction_violation_threshold": (self.driving_direction_compliance_threshold, math.inf),
+            "collision_stopped_speed_threshold": (0.0, math.inf),
+            "stopped_speed_threshold": (0.0, math.inf),
+            "static_collision_score": (0.0, 1.0),
+            "ahead_angle_deg": (0.0, 180.0),
+            "behind_angle_deg": (0.0, 180.0),
+            "progress_distance_threshold": (0.0, math.inf),
+        }
+        for name, (low, high) in ranges.items():
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise ValueError(f"PDMSConfig: {name} must lie in [{low:g}, {high:g}], got {value!r}")
+        steps = self.ttc_future_steps
+        if not steps or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= self.num_poses
+                            for k in steps):
+            raise ValueError(f"PDMSConfig: ttc_future_steps must be integers in [0, {self.num_poses}], got {steps!r}")
 
     @property
     def weights(self) -> np.ndarray:
@@ -136,6 +158,19 @@ class PDMSConfig:
             [self.progress_weight, self.ttc_weight, self.comfort_weight, self.driving_direction_weight],
             dtype=np.float64,
         )
+
+
+def _check_finite(config: object, where: str) -> None:
+    """Every float of a (nested) config dataclass must be finite: a NaN or Inf would only show up as NaN
+    scores, or as every comparison silently false."""
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if is_dataclass(value):
+            _check_finite(value, f"{where}.{f.name}")
+            continue
+        for item in value if isinstance(value, tuple) else (value,):
+            if isinstance(item, (float, np.floating)) and not math.isfinite(item):
+                raise ValueError(f"{where}: {f.name} must be finite, got {value!r}")
 
 
 AGENT_TYPES = frozenset({"vehicle", "pedestrian", "bicycle"})  # collision -> NC 0

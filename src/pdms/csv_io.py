@@ -32,7 +32,7 @@ import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Mapping, Sequence
+from typing import IO, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -369,27 +369,61 @@ def write_results_csv(path: str | os.PathLike, rows: Sequence[Mapping]) -> None:
 def read_results_csv(path: str | os.PathLike) -> list[dict]:
     """Read the per-token rows of a result CSV written by this module or by NAVSIM (average row dropped).
 
-    Raises TrajectoryCSVError if the file is not a result CSV.
+    Raises TrajectoryCSVError if the file is not a result CSV or any row is damaged: a row with more or fewer
+    fields than the header (e.g. torn mid-row), an empty token, ``valid`` other than True / False, a metric that
+    is not a number, a valid row with an empty metric, or a token listed twice. Such a file must not be
+    resumed from as if its rows were scored.
     """
     path = Path(path)
     try:
-        frame = pd.read_csv(path, index_col=0, dtype={"token": str})
-    except (OSError, ValueError, pd.errors.ParserError) as exc:
-        raise TrajectoryCSVError(f"{path}: cannot read result file ({exc})") from exc
-    missing = [c for c in ("token", "valid") if c not in frame.columns]
+        with open(path, encoding="utf-8-sig", newline="") as handle:
+            records = [(line, row) for line, row in _numbered_rows(csv.reader(handle)) if any(row)]
+    except UnicodeDecodeError as exc:
+        raise TrajectoryCSVError(f"{path}: result file is not UTF-8 text ({exc.reason} at byte {exc.start})"
+                                 ) from None
+    except (OSError, csv.Error) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise TrajectoryCSVError(f"{path}: cannot read result file ({reason})") from None
+    if not records:
+        raise TrajectoryCSVError(f"{path}: not a result CSV (the file is empty)")
+    header = [h.strip() for h in records[0][1]]
+    columns = {name: i for i, name in enumerate(header) if name}
+    missing = [c for c in ("token", "valid") if c not in columns]
     if missing:
         raise TrajectoryCSVError(f"{path}: not a result CSV (missing column(s) {', '.join(missing)})")
-    frame = frame[frame["token"] != AVERAGE_TOKEN]
-    rows = []
-    for line, record in enumerate(frame.to_dict("records"), start=2):
-        valid = record["valid"]
-        if isinstance(valid, str):
-            if valid not in ("True", "False"):
-                raise TrajectoryCSVError(f"{path} line {line}: valid must be True or False, got {valid!r}")
-            valid = valid == "True"
-        row = {"token": str(record["token"]), "valid": bool(valid)}
+    metrics = [c for c in METRIC_COLUMNS if c in columns]
+    rows, first_line = [], {}
+    for line, record in records[1:]:
+        where = f"{path} line {line}"
+        if len(record) != len(header):
+            raise TrajectoryCSVError(f"{where}: {len(record)} fields, header has {len(header)} (a torn or edited "
+                                     "row)")
+        token = record[columns["token"]].strip()
+        if not token:
+            raise TrajectoryCSVError(f"{where}: token is empty")
+        if token == AVERAGE_TOKEN:
+            continue
+        if token in first_line:
+            raise TrajectoryCSVError(f"{where}: token {token} appears twice (first on line {first_line[token]})")
+        first_line[token] = line
+        valid = record[columns["valid"]].strip()
+        if valid not in ("True", "False"):
+            raise TrajectoryCSVError(f"{where}: valid must be True or False, got {valid!r}")
+        row = {"token": token, "valid": valid == "True"}
         for column in METRIC_COLUMNS:
-            value = record.get(column, math.nan)
-            row[column] = math.nan if value is None or pd.isna(value) else float(value)
+            text = record[columns[column]].strip() if column in columns else ""
+            try:
+                row[column] = math.nan if text == "" else float(text)
+            except ValueError:
+                raise TrajectoryCSVError(f"{where} (token {token}): {column} is not a number: {text!r}") from None
+            if row["valid"] and column in metrics and not math.isfinite(row[column]):
+                raise TrajectoryCSVError(f"{where} (token {token}): a valid row needs a finite {column}, got "
+                                         f"{text!r}")
         rows.append(row)
     return rows
+
+
+def _numbered_rows(reader) -> Iterator[tuple[int, list[str]]]:
+    """(physical line the record ends on, fields) of a csv.reader."""
+    for row in reader:
+        yield reader.line_num, row

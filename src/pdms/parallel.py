@@ -24,6 +24,8 @@ import math
 import multiprocessing as mp
 import os
 import signal
+import sys
+import threading
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -166,12 +168,47 @@ def _score_bounds(items: Sequence[ScoreItem], bounds: tuple[int, int], score_fn:
     return score_chunk(items[start:stop], start, batch_fn, config)
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+PARENT_POLL_S = 1.0  # [s] how often a worker checks that its parent is still alive (portable fallback)
+
+
+def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Make this (worker) process end when the process ``parent_pid`` ends, however it ends (SIGKILL included).
+
+    On Linux the kernel delivers SIGKILL to this process when its parent dies (``prctl(PR_SET_PDEATHSIG)``);
+    everywhere, a daemon thread also polls ``os.getppid()`` every ``poll_s`` seconds and exits the process
+    once the parent is gone (the process was re-parented). Call it first thing in a worker initializer;
+    ``parent_pid`` is the pid of the process that created the pool, read there (if the parent died before
+    this call, the process exits at once).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no usable libc: the watchdog below still works
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="pdms-parent-watchdog", daemon=True).start()
+
+
 # Worker-process state, set once per worker by _init_worker.
 _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(items: Sequence[ScoreItem], score_fn: ScoreFn | None, batch_fn: BatchFn | None,
-                 config: Any) -> None:
+                 config: Any, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:  # a killed parent must not leave workers behind
+        die_with_parent(parent_pid)
     # Ctrl-C reaches the whole process group: let only the parent react (it saves results, ends the workers).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER.update(items=items, score_fn=score_fn, batch_fn=batch_fn, config=config)
@@ -225,7 +262,8 @@ def iter_scores(items: Sequence[ScoreItem], *, workers: int = 1, config: Any = N
         methods = mp.get_all_start_methods()
         context = mp.get_context("fork" if "fork" in methods else "spawn")
         pool = ProcessPoolExecutor(max_workers=min(workers, len(bounds)), mp_context=context,
-                                   initializer=_init_worker, initargs=(items, score_fn, batch_fn, config))
+                                   initializer=_init_worker,
+                                   initargs=(items, score_fn, batch_fn, config, os.getpid()))
         try:
             # Own futures rather than pool.map: map cancels its futures when abandoned, which races with
             # terminating the workers on Python < 3.12.
@@ -366,7 +404,7 @@ def check_resume(out: str | os.PathLike, stamp: dict, mode: bool | None) -> bool
     record = run_record_path(out)
     try:
         previous = json.loads(record.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # missing, unreadable or not a run record
         previous = None
     if previous == stamp:
         return True
