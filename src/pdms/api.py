@@ -16,7 +16,7 @@ import numpy as np
 from .aggregate import batch_progress, pairwise_progress, pdm_score
 from .config import PDMSConfig
 from .geometry import MapIndex, ObjectTable, ego_areas, ego_coords
-from .interpolation import candidate_poses_to_global
+from .interpolation import candidate_poses_to_global, candidate_poses_to_global_many
 from .metrics import (
     comfort_terms,
     drivable_area_compliance,
@@ -224,6 +224,21 @@ def _proposal_poses(scene: Scene, candidates: np.ndarray) -> np.ndarray:
     return np.concatenate([scene.reference_steps[None], cand], axis=0)
 
 
+def _proposal_poses_many(scenes: Sequence[Scene], candidates: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """:func:`_proposal_poses` of many scenes, the candidates of scenes with equally many interpolated together."""
+    out: list[np.ndarray | None] = [None] * len(scenes)
+    by_count: dict[int, list[int]] = {}
+    for i, cand in enumerate(candidates):
+        by_count.setdefault(len(cand), []).append(i)
+    for idx in by_count.values():
+        glob = candidate_poses_to_global_many(np.stack([scenes[i].ego.rear_axle for i in idx]),
+                                              [scenes[i].ego.timestamp_us for i in idx],
+                                              np.stack([candidates[i] for i in idx]))
+        for i, g in zip(idx, glob):
+            out[i] = np.concatenate([scenes[i].reference_steps[None], g], axis=0)
+    return out
+
+
 def _pairwise_result(scene: Scene, m: ProposalMetrics, config: PDMSConfig, details: bool) -> PDMSResult:
     """Candidates 1.. of ``m`` scored against the reference at index 0."""
     mult = m.nc * m.dac
@@ -254,14 +269,16 @@ def score_batch(
     metrics over groups of scenes with up to ``metric_batch`` proposals (merged map / object tables).
     """
     results: list[PDMSResult] = []
-    pending: list[tuple[Scene, int]] = []
-    poses: list[np.ndarray] = []
-    inits: list[np.ndarray] = []
+    pending: list[tuple[Scene, int]] = []  # (scene, proposals = 1 reference + G candidates)
+    candidates: list[np.ndarray] = []  # (G, 8, 3) of each pending scene
 
     def flush() -> None:
         if not pending:
             return
-        build_lookups([scene for scene, _ in pending])
+        scenes = [scene for scene, _ in pending]
+        build_lookups(scenes)
+        poses = _proposal_poses_many(scenes, candidates)
+        inits = [np.broadcast_to(scene.initial_state, (n, 11)) for scene, n in pending]
         states = simulate(np.concatenate(inits, axis=0), np.concatenate(poses, axis=0), config)
         start = 0
         group: list[tuple[Scene, int]] = []
@@ -281,8 +298,7 @@ def score_batch(
             start += n
         run(group, group_start)
         pending.clear()
-        poses.clear()
-        inits.clear()
+        candidates.clear()
 
     for item in items:
         if isinstance(item, Scenario):
@@ -292,10 +308,8 @@ def score_batch(
         else:
             scene, cand = item
         cand = _check_candidates(scene.token, cand)
-        p = _proposal_poses(scene, cand)
-        pending.append((scene, len(p)))
-        poses.append(p)
-        inits.append(np.broadcast_to(scene.initial_state, (len(p), 11)))
+        pending.append((scene, len(cand) + 1))
+        candidates.append(cand)
         if len(pending) >= chunk:
             flush()
     flush()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Sequence
 
 import numpy as np
 
@@ -79,6 +80,51 @@ def interpolate_poses(node_times_us: np.ndarray, node_poses: np.ndarray, query_u
     y_lo, y_hi = values[:, lo], values[:, hi]
     slope = (y_hi - y_lo) / (nodes[hi] - nodes[lo])[:, None]
     out = slope * (query - nodes[lo])[:, None] + y_lo
+    out[..., 2] = principal_value(out[..., 2])
+    return out
+
+
+def candidate_poses_to_global_many(ego_poses: np.ndarray, timestamps_us: Sequence[int], candidates: np.ndarray,
+                                   interval_s: float = 0.5) -> np.ndarray:
+    """:func:`candidate_poses_to_global` of S scenes at once: ego poses (S, 3), timestamps (S,), candidates
+    (S, G, K, 3) -> (S, G, 41, 3); element for element the same operations, so the same numbers."""
+    candidates = np.asarray(candidates, dtype=np.float64)
+    num_scenes, num_groups, num_poses = candidates.shape[:3]
+    ego = np.asarray(ego_poses, dtype=np.float64).reshape(num_scenes, 3)
+    # math.cos / math.sin per scene, as the single-scene path (numpy's vectorised versions may differ in the
+    # last bit)
+    c0 = np.array([math.cos(float(h)) for h in ego[:, 2]])[:, None, None]
+    s0 = np.array([math.sin(float(h)) for h in ego[:, 2]])[:, None, None]
+    xr, yr, hr = candidates[..., 0], candidates[..., 1], candidates[..., 2]
+    cr, sr = np.cos(hr), np.sin(hr)
+    x = c0 * xr + (-s0) * yr + ego[:, 0, None, None]
+    y = s0 * xr + c0 * yr + ego[:, 1, None, None]
+    heading = np.arctan2(s0 * cr + c0 * sr, c0 * cr + (-s0) * sr)
+    absolute = np.stack([x, y, heading], axis=-1)  # (S, G, K, 3)
+    start = np.broadcast_to(ego[:, None, None, :], (num_scenes, num_groups, 1, 3))
+    nodes = np.concatenate([start, absolute], axis=2)  # (S, G, K + 1, 3)
+    node_times = np.array([[t, *candidate_node_times_us(int(t), num_poses, interval_s)] for t in timestamps_us],
+                          dtype=np.int64).reshape(num_scenes, num_poses + 1)
+    query = np.stack([sampling_times_us(int(t)) for t in timestamps_us]).reshape(num_scenes, -1)
+    return _interpolate_rows(node_times, nodes, query)
+
+
+def _interpolate_rows(node_times_us: np.ndarray, node_poses: np.ndarray, query_us: np.ndarray) -> np.ndarray:
+    """:func:`interpolate_poses` per scene: node times (S, N), poses (S, G, N, 3), queries (S, T) -> (S, G, T, 3)."""
+    nodes = np.asarray(node_times_us, dtype=np.float64)
+    query = np.clip(np.asarray(query_us), node_times_us[:, :1], node_times_us[:, -1:]).astype(np.float64)
+    num_nodes = nodes.shape[1]
+    # searchsorted(side="left") per row: the number of nodes strictly before the query
+    hi = np.clip((nodes[:, None, :] < query[:, :, None]).sum(axis=2), 1, num_nodes - 1)  # (S, T)
+    lo = hi - 1
+    values = np.array(node_poses, dtype=np.float64, copy=True)
+    values[..., 2] = np.unwrap(values[..., 2], axis=-1)
+    rows = np.arange(len(nodes))[:, None]
+    n_lo, n_hi = nodes[rows, lo], nodes[rows, hi]  # (S, T)
+    take = lambda idx: np.take_along_axis(values, idx[:, None, :, None], axis=2)  # noqa: E731  (S, G, T, 3)
+    y_lo, y_hi = take(lo), take(hi)
+    slope = (y_hi - y_lo) / (n_hi - n_lo)[:, None, :, None]
+    out = slope * (query - n_lo)[:, None, :, None] + y_lo
     out[..., 2] = principal_value(out[..., 2])
     return out
 

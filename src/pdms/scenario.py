@@ -17,6 +17,7 @@ import gc
 import gzip
 import json
 import math
+import operator
 import os
 import zlib
 from dataclasses import dataclass, replace
@@ -331,6 +332,10 @@ def _finite_rows(rows: Any, width: int) -> np.ndarray | None:
     return arr if np.isfinite(arr).all() else None
 
 
+_OBJECT_FIELDS = operator.itemgetter("token", "type", "pose", "size")
+_VELOCITY = operator.methodcaller("get", "velocity", (0.0, 0.0))  # static objects may omit it
+
+
 def _observation_columns(frames: Any) -> tuple | None:
     """Observation rows of well-formed interchange frames, checked in bulk (about 10x faster than one object
     at a time); None if anything is unusual, so that the caller's per-object loop reports it."""
@@ -340,15 +345,17 @@ def _observation_columns(frames: Any) -> tuple | None:
     objects = list(chain.from_iterable(frames))
     if not {dict}.issuperset(map(type, objects)):
         return None
+    zero = [0.0, 0.0]
     try:
-        tokens = [o["token"] for o in objects]
-        types = [o["type"] for o in objects]
-        poses = [o["pose"] for o in objects]
-        sizes = [o["size"] for o in objects]
-        velocities = [o.get("velocity") for o in objects]
+        columns = zip(*map(_OBJECT_FIELDS, objects)) if objects else iter([(), (), (), ()])
+        tokens, types, poses, sizes = columns
+        velocities = list(map(_VELOCITY, objects))
         if not ({str}.issuperset(map(type, tokens)) and OBJECT_TYPES.issuperset(types)):
             return None
-        sizes = [[*size, 0.0] if type(size) in (list, tuple) and len(size) == 2 else size for size in sizes]
+        if not {3}.issuperset(map(len, sizes)):  # 2 entries: height omitted
+            sizes = [[*size, 0.0] if type(size) in (list, tuple) and len(size) == 2 else size for size in sizes]
+        if None in velocities:  # an explicit null
+            velocities = [zero if v is None else v for v in velocities]
     except (KeyError, TypeError):
         return None
     start = 0
@@ -356,9 +363,7 @@ def _observation_columns(frames: Any) -> tuple | None:
         if len(set(tokens[start : start + count])) != count:
             return None
         start += count
-    zero = [0.0, 0.0]
-    arrays = (_finite_rows(poses, 3), _finite_rows(sizes, 3),
-              _finite_rows([zero if v is None else v for v in velocities], 2))
+    arrays = (_finite_rows(poses, 3), _finite_rows(sizes, 3), _finite_rows(velocities, 2))
     if any(a is None for a in arrays):
         return None
     frame = np.repeat(np.arange(len(frames), dtype=np.int64), counts)
