@@ -303,7 +303,9 @@ class IncrementalResults:
 
     ``order``: the tokens in the order the final file should list them (tokens not in it go last, in arrival
     order). ``existing``: rows kept from an earlier run. Every :meth:`add` stores rows; the file is rewritten
-    atomically when ``flush_interval_s`` has passed since the last write, and always by :meth:`flush`.
+    atomically when ``flush_interval_s`` has passed since the last write (and at least 20 times the last write's
+    duration, so that rewriting a large file never takes more than about 5 % of a run; 0 = at every add), and
+    always by :meth:`flush`.
     ``on_flush`` is called after each write (e.g. to write a problems report alongside).
     """
 
@@ -317,6 +319,7 @@ class IncrementalResults:
         for row in existing:
             self._rows[row["token"]] = dict(row)
         self._last_flush = time.monotonic()
+        self._last_write_s = 0.0  # [s] duration of the last write
         self.writes = 0
 
     def __contains__(self, token: str) -> bool:
@@ -327,7 +330,8 @@ class IncrementalResults:
             if row["token"] in self._rows:
                 raise ValueError(f"token {row['token']}: scored twice in one result file")
             self._rows[row["token"]] = dict(row)
-        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+        wait = self.flush_interval_s and max(self.flush_interval_s, 20.0 * self._last_write_s)  # 0: every add
+        if time.monotonic() - self._last_flush >= wait:
             self.flush()
 
     def rows(self) -> list[dict]:
@@ -338,8 +342,10 @@ class IncrementalResults:
                       key=lambda r: (self._rank.get(r["token"], late), arrival[r["token"]]))
 
     def flush(self) -> None:
+        start = time.monotonic()
         write_results_csv(self.path, self.rows())
         self._last_flush = time.monotonic()
+        self._last_write_s = self._last_flush - start
         self.writes += 1
         if self.on_flush is not None:
             self.on_flush()
