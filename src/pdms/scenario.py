@@ -303,7 +303,10 @@ def _number(value: Any, where: str, token: str) -> float:
 
 def _short(value: Any, limit: int = 60) -> str:
     """repr of a value for an error message, cut to ``limit`` characters."""
-    text = repr(value)
+    try:
+        text = repr(value)
+    except RecursionError:  # nested too deeply to print
+        return f"a deeply nested {type(value).__name__}"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -501,9 +504,9 @@ def scene_from_dict(d: dict) -> Scene:
         raise ScenarioError("scenario ?: missing field token (a non-empty string)")
     fmt = d.get("format", FORMAT)
     if fmt != FORMAT:
-        raise ScenarioError(f"scenario {token}: format is {fmt!r}, expected {FORMAT!r}")
+        raise ScenarioError(f"scenario {token}: format is {_short(fmt)}, expected {FORMAT!r}")
     if d.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
-        raise ScenarioError(f"scenario {token}: format_version {d.get('format_version')!r} is not supported")
+        raise ScenarioError(f"scenario {token}: format_version {_short(d.get('format_version'))} is not supported")
 
     ref = _field(d, "pdm_reference", "", token)
     ref_interval = _number(_field(ref, "interval_s", "pdm_reference", token), "pdm_reference.interval_s", token)
@@ -669,6 +672,8 @@ def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -
                     scenario = scenario_from_dict(item, require_candidate=require_candidate)
             except ScenarioError as exc:
                 raise ScenarioError(f"{where}: {exc}") from None
+            except RecursionError:
+                raise ScenarioError(f"{where}: a value is nested too deeply") from None
             yield scenario
 
 

@@ -153,6 +153,9 @@ SCENE_FILE_CASES = {  # name -> (make the SCENES argument in tmp_path, fragments
     "integer_beyond_float_range": (lambda d: _write_bytes(d / "big.jsonl", json.dumps(_scene()).replace(
         '"velocity": [10.0, 0.0]', '"velocity": [1' + "0" * 400 + ', 0.0]').encode() + b"\n"),
                                    ("ego.velocity[0] is too large",)),
+    "deeply_nested_pose": (lambda d: _jsonl(d / "n.jsonl", [_changed(lambda s: s["observation"]["frames"].__setitem__(
+        0, [{"token": "c", "type": "vehicle", "pose": json.loads(_deep(600)), "size": [4, 2, 1.5]}]))]),
+                           ("observation.frames[0][0].pose must have length 3, got 1",)),
     "wrong_frame_count": (lambda d: _jsonl(d / "f.jsonl", [_changed(lambda s: s["observation"]["frames"].pop())]),
                           ("observation.frames must have 51 entries, got 50",)),
     "unknown_object_type": (lambda d: _jsonl(d / "u.jsonl", [_changed(lambda s: s["observation"]["frames"].__setitem__(

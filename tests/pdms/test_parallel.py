@@ -213,3 +213,28 @@ def test_benchmark_script_runs_on_a_subset(tmp_path, capsys):
     assert "vs official `pdm_score()`" in text and "where the time goes" in text
     figures = json.loads(out.read_text())["figures"]
     assert figures["scenes"] == 4 and figures["amortised_1_ms"] > 0 and figures["workers_2_scenes_per_s"] > 0
+
+
+def test_benchmark_end_to_end_mode_runs_on_a_subset(tmp_path, capsys):
+    """benchmarks/bench_pdms.py --end-to-end (the whole pdms-score command) on 3 scenes; no timing is checked."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_pdms.py"
+    golden = Path(__file__).resolve().parents[3] / "shared" / "golden" / "pdms-v1.1"
+    if not golden.exists():
+        golden = Path(os.environ.get("PDMS_GOLDEN_DIR", "shared/golden/pdms-v1.1"))
+    if not golden.exists():
+        pytest.skip("golden set not available")
+    spec = importlib.util.spec_from_file_location("bench_pdms", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "bench.json"
+    assert bench.main(["--golden", str(golden), "--end-to-end", "--scenes", "3", "--repeat", "1", "--profile",
+                       "--top", "3", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "pdms-score end to end" in text and "CPU time of the process" in text and "--trajectories" in text
+    figures = json.loads(out.read_text())["figures"]
+    assert figures["scenes"] == 3 and figures["e2e_cpu_ms"] > 0 and figures["e2e_wall_ms"] > 0
+    assert len(figures["profile_self"]) == 3
