@@ -26,7 +26,7 @@ WIDTH = 110  # columns argparse wraps the help texts at
 # One line per console script for the table at the top; a script missing here fails the generator, so a new
 # command cannot land without its summary.
 SUMMARY = {
-    "pdms-score": "score trajectory CSVs against scoring caches",
+    "pdms-score": "score trajectory CSVs against scoring caches or NAVSIM metric-cache folders (PDMS v1.1, EPDMS v2.2)",
     "pdms-eval": "run an agent on a split, score with the PDM score, NAVSIM result CSV, BEV pictures, resumable",
     "navsim-bridge": "`cache`: scoring caches of a split; `synth`: the synthetic world",
     "diffadapter-train": "SFT of the trainable modules (DDPM objective), one process or torchrun",

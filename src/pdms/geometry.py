@@ -348,14 +348,20 @@ class ObjectTable:
     num_frames: np.ndarray  # (S,) frames of each scene
     unique_is_agent: np.ndarray  # (U,) bool: first occurrence is a vehicle / pedestrian / bicycle
     unique_speed: np.ndarray  # (U,) |velocity| of the first occurrence [m/s]
+    given_polygons: np.ndarray | None = None  # (K,) exact footprints given by the observation (NAVSIM caches)
 
     def polygons_of(self, rows: np.ndarray) -> np.ndarray:
-        """Shapely polygons of ``rows`` (only the few rows whose contacts need GEOS are ever built)."""
+        """Shapely polygons of ``rows`` (the observation's own footprints when it has them; otherwise built from
+        the rings, only for the few rows whose contacts need GEOS)."""
+        if self.given_polygons is not None:
+            return self.given_polygons[rows]
         return shapely.polygons(self.rings[rows]) if len(rows) else np.empty(0, dtype=object)
 
     @cached_property
     def polygons(self) -> np.ndarray:
-        """(K,) shapely polygons of all rows (built on first use)."""
+        """(K,) shapely polygons of all rows (the observation's own, or built from the rings on first use)."""
+        if self.given_polygons is not None:
+            return self.given_polygons
         return self.polygons_of(np.arange(len(self.uid)))
 
     @cached_property
@@ -401,6 +407,9 @@ class ObjectTable:
                    boxes: np.ndarray) -> "ObjectTable":
         """The table of one observation given its rows' rings (K, 5, 2), bounds (4, K) and boxes (6, K)."""
         num_rows = len(obs.tokens)
+        exact = obs.polygons is not None and num_rows > 0  # NAVSIM caches carry the footprints themselves
+        if exact:
+            bounds = np.ascontiguousarray(shapely.bounds(obs.polygons).T)
         uid_of: dict[str, int] = {}
         first_rows: list[int] = []
         uid = np.empty(num_rows, dtype=np.int64)
@@ -428,6 +437,7 @@ class ObjectTable:
             num_frames=np.array([obs.num_frames], dtype=np.int64),
             unique_is_agent=np.array([obs.types[k] in AGENT_TYPES for k in first], dtype=bool),
             unique_speed=np.hypot(obs.velocities[first, 0], obs.velocities[first, 1]) if len(first) else np.zeros(0),
+            given_polygons=obs.polygons if exact else None,
         )
 
     @classmethod
@@ -457,6 +467,8 @@ class ObjectTable:
             num_frames=np.concatenate([t.num_frames for t in tables]),
             unique_is_agent=np.concatenate([t.unique_is_agent for t in tables]),
             unique_speed=np.concatenate([t.unique_speed for t in tables]),
+            given_polygons=(np.concatenate([t.polygons for t in tables])
+                            if any(t.given_polygons is not None for t in tables) else None),
         )
 
 
