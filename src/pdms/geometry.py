@@ -88,7 +88,7 @@ class MapIndex:
     polygons of their own scene.
     """
 
-    polygons: np.ndarray  # (M,) shapely polygons (prepared)
+    polygons: np.ndarray  # (M,) shapely polygons (prepared for GEOS on first query)
     bounds: np.ndarray  # (M, 4)
     drivable: np.ndarray  # (M,) bool: ROADBLOCK, INTERSECTION, DRIVABLE_AREA, CARPARK_AREA
     lane: np.ndarray  # (M,) bool: LANE, LANE_CONNECTOR
@@ -101,22 +101,35 @@ class MapIndex:
 
     @classmethod
     def build(cls, objects: Sequence["MapObject"], route_lane_ids: Sequence[str]) -> "MapIndex":
-        route = set(route_lane_ids)
+        return cls.build_many([(objects, route_lane_ids)])[0]
+
+    @classmethod
+    def build_many(cls, maps: Sequence[tuple[Sequence["MapObject"], Sequence[str]]]) -> list["MapIndex"]:
+        """One index per (map objects, route lane ids), computed with one set of bulk calls for all of them
+        (every quantity is per polygon, so the values equal separate builds)."""
+        if not maps:
+            return []
+        counts = np.array([len(objects) for objects, _ in maps], dtype=np.int64)
+        objects = [m for objs, _ in maps for m in objs]
         types = [m.type for m in objects]
         lane = np.array([t in LANE_TYPES for t in types], dtype=bool)
-        polygons = np.array([m.polygon for m in objects], dtype=object)
-        shapely.prepare(polygons)
-        return cls(
+        on_route = np.array([m.token in route for objs, ids in maps for route in (set(ids),) for m in objs],
+                            dtype=bool)
+        polygons = np.empty(len(objects), dtype=object)
+        polygons[:] = [m.polygon for m in objects]  # prepared for GEOS when first queried (_contains_xy)
+        columns = dict(
             polygons=polygons,
             bounds=shapely.bounds(polygons).reshape(-1, 4),
             drivable=np.array([t in DRIVABLE_TYPES for t in types], dtype=bool),
             lane=lane,
-            on_route=lane & np.array([m.token in route for m in objects], dtype=bool),
+            on_route=lane & on_route,
             intersection=np.array([t == "INTERSECTION" for t in types], dtype=bool),
-            offsets=np.zeros(1, dtype=np.int64),
-            counts=np.array([len(objects)], dtype=np.int64),
             **_enclosing_quads(polygons),
         )
+        ends = np.cumsum(counts)
+        return [cls(offsets=np.zeros(1, dtype=np.int64), counts=counts[s : s + 1],
+                    **{name: value[e - n : e] for name, value in columns.items()})
+                for s, (n, e) in enumerate(zip(counts, ends))]
 
     @classmethod
     def merge(cls, indices: Sequence["MapIndex"]) -> "MapIndex":
@@ -150,8 +163,15 @@ class MapIndex:
         x, y = points[:, 0:1], points[:, 1:2]
         b = self.bounds
         pi, mi = np.nonzero((x >= b[:, 0]) & (x <= b[:, 2]) & (y >= b[:, 1]) & (y <= b[:, 3]))
-        inside[pi, mi] = shapely.contains_xy(self.polygons[mi], points[pi, 0], points[pi, 1])
+        inside[pi, mi] = _contains_xy(self.polygons[mi], points[pi, 0], points[pi, 1])
         return inside
+
+
+def _contains_xy(polygons: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """GEOS strict containment, polygons prepared on first use (preparing is kept on the geometry object, and
+    only the polygons that reach GEOS need it; the answer is the same prepared or not)."""
+    shapely.prepare(polygons)
+    return shapely.contains_xy(polygons, x, y)
 
 
 HALF_PLANE_TOLERANCE = 1e-6  # [m] closer to an edge line than this: decided by GEOS
@@ -232,7 +252,7 @@ def _points_in_map(index: MapIndex, points: np.ndarray, polys: np.ndarray) -> np
     inside = index.exact_quad[polys] & (lowest > HALF_PLANE_TOLERANCE)
     unsure = np.flatnonzero(~outside & ~inside)
     if len(unsure):
-        inside[unsure] = shapely.contains_xy(index.polygons[polys[unsure]], points[unsure, 0], points[unsure, 1])
+        inside[unsure] = _contains_xy(index.polygons[polys[unsure]], points[unsure, 0], points[unsure, 1])
     return inside
 
 
@@ -318,7 +338,7 @@ class ObjectTable:
     frame_offset[s] + num_frames[s] - 1`` of ``frame_rows``; unique-object ids are global.
     """
 
-    polygons: np.ndarray  # (K,) shapely polygons of the rows
+    rings: np.ndarray  # (K, 5, 2) closed box rings of the rows (FL, RL, RR, FR, FL)
     bounds: np.ndarray  # (4, K) xmin, ymin, xmax, ymax
     boxes: np.ndarray  # (6, K) centre x, y, cos h, sin h, half length, half width
     uid: np.ndarray  # (K,) unique-object id of each row
@@ -328,6 +348,21 @@ class ObjectTable:
     num_frames: np.ndarray  # (S,) frames of each scene
     unique_is_agent: np.ndarray  # (U,) bool: first occurrence is a vehicle / pedestrian / bicycle
     unique_speed: np.ndarray  # (U,) |velocity| of the first occurrence [m/s]
+    given_polygons: np.ndarray | None = None  # (K,) exact footprints given by the observation (NAVSIM caches)
+
+    def polygons_of(self, rows: np.ndarray) -> np.ndarray:
+        """Shapely polygons of ``rows`` (the observation's own footprints when it has them; otherwise built from
+        the rings, only for the few rows whose contacts need GEOS)."""
+        if self.given_polygons is not None:
+            return self.given_polygons[rows]
+        return shapely.polygons(self.rings[rows]) if len(rows) else np.empty(0, dtype=object)
+
+    @cached_property
+    def polygons(self) -> np.ndarray:
+        """(K,) shapely polygons of all rows (the observation's own, or built from the rings on first use)."""
+        if self.given_polygons is not None:
+            return self.given_polygons
+        return self.polygons_of(np.arange(len(self.uid)))
 
     @cached_property
     def frame_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -345,11 +380,36 @@ class ObjectTable:
 
     @classmethod
     def build(cls, obs: "Observation") -> "ObjectTable":
-        num_rows = len(obs.tokens)
-        coords = box_coords(obs.poses[:, :2], obs.poses[:, 2], obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0)
+        return cls.build_many([obs])[0]
+
+    @classmethod
+    def build_many(cls, observations: Sequence["Observation"]) -> list["ObjectTable"]:
+        """One table per observation; the row geometry of all of them is computed with one set of bulk calls
+        (it is per row, so the values equal separate builds)."""
+        if not observations:
+            return []
+        rows = np.array([len(obs.tokens) for obs in observations], dtype=np.int64)
+        poses = np.concatenate([obs.poses for obs in observations]).reshape(-1, 3)
+        sizes = np.concatenate([obs.sizes for obs in observations]).reshape(-1, 3)
+        num_rows = len(poses)
+        coords = box_coords(poses[:, :2], poses[:, 2], sizes[:, 0] / 2.0, sizes[:, 1] / 2.0)
         ring = closed_ring(coords.reshape(num_rows, 5, 2))
+        bounds = np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0))
+        boxes = np.stack([poses[:, 0], poses[:, 1], np.cos(poses[:, 2]), np.sin(poses[:, 2]),
+                          sizes[:, 0] / 2.0, sizes[:, 1] / 2.0]).reshape(6, num_rows)
+        ends = np.cumsum(rows)
+        return [cls._from_rows(obs, ring[e - n : e], np.ascontiguousarray(bounds[:, e - n : e]),
+                               np.ascontiguousarray(boxes[:, e - n : e]))
+                for obs, n, e in zip(observations, rows, ends)]
+
+    @classmethod
+    def _from_rows(cls, obs: "Observation", rings: np.ndarray, bounds: np.ndarray,
+                   boxes: np.ndarray) -> "ObjectTable":
+        """The table of one observation given its rows' rings (K, 5, 2), bounds (4, K) and boxes (6, K)."""
+        num_rows = len(obs.tokens)
         exact = obs.polygons is not None and num_rows > 0  # NAVSIM caches carry the footprints themselves
-        polygons = obs.polygons if exact else shapely.polygons(ring) if num_rows else np.empty(0, dtype=object)
+        if exact:
+            bounds = np.ascontiguousarray(shapely.bounds(obs.polygons).T)
         uid_of: dict[str, int] = {}
         first_rows: list[int] = []
         uid = np.empty(num_rows, dtype=np.int64)
@@ -367,11 +427,9 @@ class ObjectTable:
         slot = np.arange(num_rows) - np.repeat(np.cumsum(counts) - counts, counts)
         frame_rows[obs.frame[order], slot] = order
         return cls(
-            polygons=polygons,
-            bounds=(np.ascontiguousarray(shapely.bounds(polygons).T) if exact else
-                    np.ascontiguousarray(ring_bounds(ring).T) if num_rows else np.zeros((4, 0))),
-            boxes=np.stack([obs.poses[:, 0], obs.poses[:, 1], np.cos(obs.poses[:, 2]), np.sin(obs.poses[:, 2]),
-                            obs.sizes[:, 0] / 2.0, obs.sizes[:, 1] / 2.0]).reshape(6, num_rows),
+            rings=rings,
+            bounds=bounds,
+            boxes=boxes,
             uid=uid,
             usable=usable,
             frame_rows=frame_rows,
@@ -379,6 +437,7 @@ class ObjectTable:
             num_frames=np.array([obs.num_frames], dtype=np.int64),
             unique_is_agent=np.array([obs.types[k] in AGENT_TYPES for k in first], dtype=bool),
             unique_speed=np.hypot(obs.velocities[first, 0], obs.velocities[first, 1]) if len(first) else np.zeros(0),
+            given_polygons=obs.polygons if exact else None,
         )
 
     @classmethod
@@ -398,7 +457,7 @@ class ObjectTable:
             frame_rows[start : start + f, :r] = np.where(t.frame_rows >= 0, t.frame_rows + off, -1)
             start += f
         return cls(
-            polygons=np.concatenate([t.polygons for t in tables]),
+            rings=np.concatenate([t.rings for t in tables]).reshape(-1, 5, 2),
             bounds=np.concatenate([t.bounds for t in tables], axis=1),
             boxes=np.concatenate([t.boxes for t in tables], axis=1),
             uid=np.concatenate([t.uid + off for t, off in zip(tables, uid_off)]),
@@ -408,6 +467,8 @@ class ObjectTable:
             num_frames=np.concatenate([t.num_frames for t in tables]),
             unique_is_agent=np.concatenate([t.unique_is_agent for t in tables]),
             unique_speed=np.concatenate([t.unique_speed for t in tables]),
+            given_polygons=(np.concatenate([t.polygons for t in tables])
+                            if any(t.given_polygons is not None for t in tables) else None),
         )
 
 
@@ -464,7 +525,7 @@ def overlap_pairs(
     if len(unsure):
         used, inverse = np.unique(fi[unsure], return_inverse=True)
         ego_polys = shapely.polygons(rings_of(used))
-        hit[unsure] = shapely.intersects(ego_polys[inverse], table.polygons[ri[unsure]])
+        hit[unsure] = shapely.intersects(ego_polys[inverse], table.polygons_of(ri[unsure]))
     return fi[hit], ri[hit]
 
 

@@ -12,12 +12,17 @@ scenario token and the field, e.g. ``scenario pub_00012: candidate.poses[3][1] i
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import gzip
 import json
 import math
+import operator
 import os
+import zlib
 from dataclasses import dataclass, replace
 from functools import cached_property
+from itertools import chain
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 
@@ -132,6 +137,12 @@ class Observation:
     def from_frames(cls, frames: Sequence[Sequence[dict]], where: str = "observation", token: str = "?",
                     interval_s: float = 0.1, collided_track_ids: Iterable[str] = ()) -> "Observation":
         """Build from per-frame lists of ``{token, type, pose, size, velocity?}`` dicts (interchange form)."""
+        fast = _observation_columns(frames)
+        if fast is not None:  # well-formed input: checked in bulk; otherwise the loop below finds the problem
+            frame_idx, tokens, types, poses, sizes, velocities = fast
+            return cls(num_frames=len(frames), frame=frame_idx, tokens=tokens, types=types, poses=poses,
+                       sizes=sizes, velocities=velocities, interval_s=interval_s,
+                       collided_track_ids=tuple(collided_track_ids))
         frame_idx, tokens, types, poses, sizes, velocities = [], [], [], [], [], []
         for f, objects in enumerate(frames):
             if not isinstance(objects, (list, tuple)):
@@ -234,6 +245,21 @@ class Scene:
         return replace(self, observation=observation)
 
 
+def build_lookups(scenes: Sequence[Scene]) -> None:
+    """Compute the cached map indices and object tables of many scenes together (bulk numpy / shapely calls
+    instead of a few dozen small ones per scene); what a scene has already is kept. The values equal those
+    built one scene at a time, on first use."""
+    from .geometry import MapIndex, ObjectTable
+
+    todo = [s for s in scenes if "map_index" not in s.__dict__]
+    for scene, index in zip(todo, MapIndex.build_many([(s.map_objects, s.route_lane_ids) for s in todo])):
+        scene.__dict__["map_index"] = index  # what functools.cached_property stores
+    observations = list({id(s.observation): s.observation for s in scenes
+                         if "table" not in s.observation.__dict__}.values())
+    for obs, table in zip(observations, ObjectTable.build_many(observations)):
+        obs.__dict__["table"] = table
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A scene and, optionally, the candidate trajectory (8, 3) to score, ego frame, 0.5 s apart."""
@@ -269,13 +295,88 @@ def _string(value: Any, where: str, token: str) -> str:
 
 def _number(value: Any, where: str, token: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"scenario {token}: {where} must be a number, got {value!r}")
-    value = float(value)
+        raise ScenarioError(f"scenario {token}: {where} must be a number, got {_short(value)}")
+    try:
+        value = float(value)
+    except OverflowError:  # an integer literal beyond the float range
+        raise ScenarioError(f"scenario {token}: {where} is too large for a float64") from None
     if math.isnan(value):
         raise ScenarioError(f"scenario {token}: {where} is NaN")
     if math.isinf(value):
         raise ScenarioError(f"scenario {token}: {where} is Inf")
     return value
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr of a value for an error message, cut to ``limit`` characters."""
+    try:
+        text = repr(value)
+    except RecursionError:  # nested too deeply to print
+        return f"a deeply nested {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# Element types the bulk checks accept without looking further: exactly what _number accepts (bool is not).
+_NUMBER_TYPES = frozenset({float, int, np.float64})
+
+
+def _finite_rows(rows: Any, width: int) -> np.ndarray | None:
+    """(n, width) float64 array of a list of ``width``-number rows, or None unless every element is a finite
+    int / float (the callers then walk the rows one by one to name the offending element)."""
+    if isinstance(rows, np.ndarray):
+        ok = rows.dtype == np.float64 and rows.ndim == 2 and rows.shape[1] == width
+        return rows.astype(np.float64) if ok and np.isfinite(rows).all() else None
+    try:
+        if not ({list, tuple}.issuperset(map(type, rows)) and {width}.issuperset(map(len, rows))):
+            return None
+    except TypeError:
+        return None
+    flat = list(chain.from_iterable(rows))
+    if not _NUMBER_TYPES.issuperset(map(type, flat)):
+        return None  # e.g. strings, which numpy would convert, or booleans
+    try:
+        arr = np.array(flat, dtype=np.float64).reshape(-1, width)
+    except OverflowError:  # an integer beyond the float range
+        return None
+    return arr if np.isfinite(arr).all() else None
+
+
+_OBJECT_FIELDS = operator.itemgetter("token", "type", "pose", "size")
+_VELOCITY = operator.methodcaller("get", "velocity", (0.0, 0.0))  # static objects may omit it
+
+
+def _observation_columns(frames: Any) -> tuple | None:
+    """Observation rows of well-formed interchange frames, checked in bulk (about 10x faster than one object
+    at a time); None if anything is unusual, so that the caller's per-object loop reports it."""
+    if not isinstance(frames, (list, tuple)) or not {list, tuple}.issuperset(map(type, frames)):
+        return None
+    counts = [len(objects) for objects in frames]
+    objects = list(chain.from_iterable(frames))
+    if not {dict}.issuperset(map(type, objects)):
+        return None
+    zero = [0.0, 0.0]
+    try:
+        columns = zip(*map(_OBJECT_FIELDS, objects)) if objects else iter([(), (), (), ()])
+        tokens, types, poses, sizes = columns
+        velocities = list(map(_VELOCITY, objects))
+        if not ({str}.issuperset(map(type, tokens)) and OBJECT_TYPES.issuperset(types)):
+            return None
+        if not {3}.issuperset(map(len, sizes)):  # 2 entries: height omitted
+            sizes = [[*size, 0.0] if type(size) in (list, tuple) and len(size) == 2 else size for size in sizes]
+        if None in velocities:  # an explicit null
+            velocities = [zero if v is None else v for v in velocities]
+    except (KeyError, TypeError):
+        return None
+    start = 0
+    for count in counts:  # a token twice in one frame
+        if len(set(tokens[start : start + count])) != count:
+            return None
+        start += count
+    arrays = (_finite_rows(poses, 3), _finite_rows(sizes, 3), _finite_rows(velocities, 2))
+    if any(a is None for a in arrays):
+        return None
+    frame = np.repeat(np.arange(len(frames), dtype=np.int64), counts)
+    return (frame, tuple(tokens), tuple(types), *arrays)
 
 
 def _vector(value: Any, length: int, where: str, token: str) -> list[float]:
@@ -294,12 +395,8 @@ def _matrix(value: Any, width: int, where: str, token: str, length: int | None =
         raise ScenarioError(f"scenario {token}: {where} must have {length} entries, got {len(value)}")
     if len(value) < min_length:
         raise ScenarioError(f"scenario {token}: {where} must have at least {min_length} entries, got {len(value)}")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-        ok = arr.ndim == 2 and arr.shape[1] == width and np.isfinite(arr).all()
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:  # slow path: find the offending element for the message
+    arr = _finite_rows(value, width)
+    if arr is None:  # slow path: find the offending element for the message
         rows = [_vector(row, width, f"{where}[{i}]", token) for i, row in enumerate(value)]
         arr = np.asarray(rows, dtype=np.float64).reshape(-1, width)
     return arr
@@ -345,9 +442,42 @@ def _ego_from_dict(e: Any, token: str) -> EgoState:
     return EgoState(timestamp_us=ts, **vectors, **optional)
 
 
+def _map_fast(raw_map: list) -> tuple[MapObject, ...] | None:
+    """Map objects of a well-formed map (plain ``polygon`` shells) built with one bulk shapely call; None if
+    anything is unusual, so that the caller's per-object loop reports it."""
+    if not {dict}.issuperset(map(type, raw_map)):
+        return None
+    try:
+        if any("holes" in m or "wkt" in m for m in raw_map):
+            return None
+        tokens = [m["token"] for m in raw_map]
+        types = [m["type"] for m in raw_map]
+        shells = [m["polygon"] for m in raw_map]
+        if not ({str}.issuperset(map(type, tokens)) and {str}.issuperset(map(type, types))
+                and {list}.issuperset(map(type, shells))):
+            return None
+    except KeyError:
+        return None
+    counts = [len(shell) for shell in shells]
+    if len(set(tokens)) != len(tokens) or (counts and min(counts) < 3):
+        return None
+    coords = _finite_rows(list(chain.from_iterable(shells)), 2)
+    if coords is None:
+        return None
+    try:  # the same construction as shapely.Polygon(shell): a linear ring (closed if open), then the polygon
+        rings = shapely.linearrings(coords, indices=np.repeat(np.arange(len(shells)), counts))
+        polygons = shapely.polygons(rings)
+    except (ValueError, shapely.errors.GEOSException):
+        return None
+    return tuple(MapObject(t, k, p) for t, k, p in zip(tokens, types, polygons.tolist()))
+
+
 def _map_from_list(raw_map: Any, token: str) -> tuple[MapObject, ...]:
     if not isinstance(raw_map, list):
         raise ScenarioError(f"scenario {token}: map must be a list")
+    fast = _map_fast(raw_map)
+    if fast is not None:
+        return fast
     objects, seen = [], set()
     for i, m in enumerate(raw_map):
         where = f"map[{i}]"
@@ -380,10 +510,10 @@ def scene_from_dict(d: dict) -> Scene:
         raise ScenarioError("scenario ?: missing field token (a non-empty string)")
     fmt = d.get("format", FORMAT)
     if fmt != FORMAT:
-        raise ScenarioError(f"scenario {token}: format is {fmt!r}, expected {FORMAT!r}")
+        raise ScenarioError(f"scenario {token}: format is {_short(fmt)}, expected {FORMAT!r}")
     version = d.get("format_version", FORMAT_VERSION)
     if version not in (FORMAT_VERSION, FORMAT_VERSION_V2) or isinstance(version, bool):
-        raise ScenarioError(f"scenario {token}: format_version {d.get('format_version')!r} is not supported")
+        raise ScenarioError(f"scenario {token}: format_version {_short(d.get('format_version'))} is not supported")
     v2 = None
     if version == FORMAT_VERSION_V2:
         from .scene_v2 import V2_NUM_FRAMES, scene_v2_from_dict
@@ -412,7 +542,7 @@ def scene_from_dict(d: dict) -> Scene:
         observation=_observation_from_dict(_field(d, "observation", "", token), token,
                                            NUM_FRAMES if v2 is None else V2_NUM_FRAMES),
         reference_interval_s=ref_interval,
-        red_lights=None if red is None else tuple(tuple(str(x) for x in f) for f in red),
+        red_lights=None if red is None else tuple(tuple(map(str, f)) for f in red),
         meta=d.get("meta") if isinstance(d.get("meta"), dict) else None,
         v2=v2,
     )
@@ -495,6 +625,22 @@ def _scenario_files(path: "os.PathLike | str") -> list[Path]:
     return [root]
 
 
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while one scenario is parsed and built.
+
+    Parsing allocates tens of thousands of lists and dicts that only reference counting frees (JSON has no
+    cycles); the collector would otherwise traverse them, and all the scenes loaded so far, many times
+    (about 15 % of the loading time)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def _iter_dicts(file: Path) -> Iterator[tuple[str, dict]]:
     """(location, object) pairs of one file; location is 'file:line' for JSON Lines."""
     opener = gzip.open if file.name.endswith(".gz") else open
@@ -504,18 +650,36 @@ def _iter_dicts(file: Path) -> Iterator[tuple[str, dict]]:
                 for lineno, line in enumerate(fh, 1):
                     if line.strip():
                         try:
-                            yield f"{file}:{lineno}", json.loads(line)
+                            with _gc_paused():
+                                item = json.loads(line)
                         except json.JSONDecodeError as exc:
                             raise ScenarioError(f"{file}:{lineno}: invalid JSON ({exc.msg})") from None
+                        except RecursionError:
+                            raise ScenarioError(f"{file}:{lineno}: JSON nested too deeply to be a scenario") from None
+                        yield f"{file}:{lineno}", item
             else:
                 try:
-                    data = json.load(fh)
+                    with _gc_paused():
+                        data = json.load(fh)
                 except json.JSONDecodeError as exc:
                     raise ScenarioError(f"{file}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+                except RecursionError:
+                    raise ScenarioError(f"{file}: JSON nested too deeply to be a scenario file") from None
                 for i, item in enumerate(data if isinstance(data, list) else [data]):
                     yield f"{file}[{i}]", item
-    except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        raise ScenarioError(f"{file}: cannot read ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{file}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError; zlib.error: corrupt data
+        raise ScenarioError(f"{file}: cannot read ({_gzip_reason(exc)})") from None
+
+
+def _gzip_reason(exc: BaseException) -> str:
+    """A short reason for a read failure of a plain or gzip file."""
+    if isinstance(exc, zlib.error):
+        return f"corrupt gzip data: {exc}"
+    if isinstance(exc, EOFError):
+        return "the gzip stream ends early (truncated file)"
+    return exc.strerror or str(exc) if isinstance(exc, OSError) else str(exc)
 
 
 def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -> Iterator[Scenario]:
@@ -534,9 +698,13 @@ def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -
     for file in _scenario_files(path):
         for where, item in _iter_dicts(file):
             try:
-                yield scenario_from_dict(item, require_candidate=require_candidate)
+                with _gc_paused():
+                    scenario = scenario_from_dict(item, require_candidate=require_candidate)
             except ScenarioError as exc:
                 raise ScenarioError(f"{where}: {exc}") from None
+            except RecursionError:
+                raise ScenarioError(f"{where}: a value is nested too deeply") from None
+            yield scenario
 
 
 def load_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -> list[Scenario]:
