@@ -362,14 +362,15 @@ _PROCESS_WORKER: dict[str, Worker] = {}
 
 
 def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
-                  threads: int, gpus: tuple[str, ...] = ()) -> None:
+                  threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
     """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
     (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
     import multiprocessing as mp
 
-    from .cache.runner import exit_with_parent
+    from pdms.parallel import die_with_parent
 
-    exit_with_parent()
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     if gpus:  # before anything imports torch in this fresh (spawned) process
@@ -412,7 +413,7 @@ def _iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
     threads = max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: agents hold torch state and threads that must not be forked.
     with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
-                             initializer=_init_process, initargs=(*make_worker, threads, tuple(gpus))) as pool:
+                             initializer=_init_process, initargs=(*make_worker, threads, tuple(gpus), os.getpid())) as pool:
         futures = [pool.submit(_run_in_process, task) for task in tasks]
         try:
             for future in as_completed(futures):

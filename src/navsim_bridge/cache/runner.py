@@ -15,11 +15,12 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
+
+from pdms.parallel import die_with_parent
 
 from ..scenes import SceneFilter, Split, SplitError, UnknownTokenError, index_scenes, split_windows
 from ..logs import load_log
@@ -63,23 +64,6 @@ class CacheRunSummary:
         rate = f", {self.scenes_per_second:.2f} scenes/s" if self.built else ""
         return (f"{self.cache_dir}: {self.built} built, {self.skipped} already cached, {len(self.failures)} failed "
                 f"of {self.total} scenes in {self.seconds:.1f} s{rate}")
-
-
-def exit_with_parent(poll_s: float = 0.5) -> None:
-    """Make this worker process exit soon after its parent dies (even by SIGKILL, which runs no clean-up).
-
-    A daemon thread polls the parent pid: when the parent is gone the process is re-parented and
-    ``os.getppid()`` changes. Call it first in a pool initializer (``pdms-eval`` and cache workers).
-    """
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(poll_s)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def plan_jobs(split: Split, log_dir: Path, tokens: Iterable[str] | None = None) -> list[LogJob]:
@@ -183,7 +167,7 @@ def build_split_cache(
             results.append(result)
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        with ctx.Pool(min(workers, len(jobs)), initializer=exit_with_parent) as pool:
+        with ctx.Pool(min(workers, len(jobs)), initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             for result in pool.imap_unordered(_pool_job, args):
                 bar.update(result.built + result.skipped + len(result.failures))
                 results.append(result)
