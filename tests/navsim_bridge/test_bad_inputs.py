@@ -466,14 +466,14 @@ def test_resume_torn_scores_csv_rescores_the_torn_row(mini_root, caches, finishe
     pd.testing.assert_frame_equal(after.reset_index(drop=True), before.reset_index(drop=True))
 
 
-def test_resume_valid_row_with_missing_metrics_is_rescored(mini_root, caches, finished_run, capsys):
-    before = _scores(finished_run)
+def test_resume_row_cut_short_inside_the_file_is_an_error(capsys, mini_root, caches, finished_run):
+    """A row cut mid-way with its newline kept is not a torn last line: pdms' strict result reader refuses the
+    file (a clear error naming the line) rather than reading NaN metrics into a valid row."""
     lines = (finished_run / "scores.csv").read_text().splitlines()
-    lines[3] = ",".join(lines[3].split(",")[:5])  # cut mid-row, newline kept: NaN metrics on a valid row
+    lines[3] = ",".join(lines[3].split(",")[:5])
     (finished_run / "scores.csv").write_text("\n".join(lines) + "\n")
-    assert eval_main(eval_args(mini_root, caches, finished_run, "--agent", "cv", "--no-progress")) == 0
-    assert "resumed: 9 scenes" in capsys.readouterr().out
-    pd.testing.assert_frame_equal(_scores(finished_run).reset_index(drop=True), before.reset_index(drop=True))
+    line = pdms_eval(capsys, *eval_args(mini_root, caches, finished_run, "--agent", "cv"))
+    assert "cannot resume from" in line and "line 4" in line and "delete" in line
 
 
 def test_resume_row_without_its_trajectory_is_rescored(mini_root, caches, finished_run, capsys):
