@@ -1,0 +1,149 @@
+"""`diffadapter-pretrain-vlm`: pretrain the mini driving-VLM on a synthetic world of its own seed.
+
+Stages, each kept under ``--out`` and resumed when the command runs again:
+
+1. ``world/``: the pretraining world (`navsim_bridge.synth`, seed ``--world-seed``, never the demo's seed 0);
+2. ``qa.jsonl``: one QA record per scene of its navtrain and navtest splits (ground truth from
+   `navsim_bridge.facts`);
+3. ``train/``: the causal-LM pretraining (``losses.jsonl``, ``checkpoint/``);
+4. ``train/model/``: the result, an ordinary Hugging Face directory (config, safetensors, tokenizer, processor)
+   that ``--backbone PATH`` loads like Cosmos-Reason2-8B.
+
+``--eval-data-root ROOT`` then measures teacher-forced answer accuracy per question type on that root's
+``--eval-split`` (e.g. the demo world's navtest) next to the majority answer of the pretraining records, and
+writes ``eval-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
+output with its defaults (docs/mini-vlm.md)::
+
+    diffadapter-pretrain-vlm --out mini-vlm-pretrain
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .trainer import PretrainConfig
+
+WORLD_SEED = 1000
+WORLD_SCENES = 1400
+WORLD_FRAMES_PER_LOG = 20
+
+
+def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1) -> None:
+    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+
+    if (root / "world.json").exists():
+        return
+    write_world(root, WorldConfig(n_scenes=scenes, seed=seed, frames_per_log=WORLD_FRAMES_PER_LOG,
+                                  frames=FrameOptions(640, 360), workers=workers))
+
+
+def build_records(data_root: Path, splits: Sequence[str], path: Path) -> list:
+    from .data import read_records, scene_records, write_records
+
+    if path.is_file():
+        return read_records(path)
+    records = [rec for split in splits for rec in scene_records(str(data_root), split)]
+    write_records(path, records)
+    return records
+
+
+def directory_checksum(directory: Path) -> str:
+    """sha256 over the sorted (relative name, file sha256) pairs of a directory's files."""
+    digest = hashlib.sha256()
+    for file in sorted(p for p in Path(directory).rglob("*") if p.is_file()):
+        digest.update(f"{file.relative_to(directory).as_posix()}\0{hashlib.sha256(file.read_bytes()).hexdigest()}\n"
+                      .encode())
+    return digest.hexdigest()
+
+
+def evaluate_model(model_dir: Path, data_root: Path, split: str, train_records: Sequence[dict], out: Path) -> dict:
+    from transformers import Qwen3VLForConditionalGeneration
+
+    from ..backbone.processor import load_processor
+    from .data import scene_records
+    from .trainer import answer_accuracy
+
+    model = Qwen3VLForConditionalGeneration.from_pretrained(str(model_dir), dtype="float32")
+    processor = load_processor(model_dir, local_files_only=True)
+    records = scene_records(str(data_root), split)
+    table = answer_accuracy(model, processor, records, train_records=train_records)
+    out.write_text(json.dumps({"data_root": str(data_root), "split": split, "scenes": len(records),
+                               "per_question": table}, indent=1) + "\n")
+    return table
+
+
+def format_accuracy(table: dict) -> str:
+    lines = [f"{'question':<12} {'n':>5} {'mini-VLM':>9} {'majority':>9}  majority answer", "-" * 72]
+    for q, row in table.items():
+        lines.append(f"{q:<12} {row['n']:>5} {100 * row['accuracy']:>8.1f}% {100 * row['majority']:>8.1f}%  "
+                     f"{row['majority_answer']}")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = PretrainConfig()
+    p = argparse.ArgumentParser(prog="diffadapter-pretrain-vlm", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="mini-vlm-pretrain", help="output folder; re-running resumes (default: %(default)s)")
+    p.add_argument("--world", default=None, help="an existing dataset root to pretrain on (default: write "
+                   "OUT/world from --world-seed)")
+    p.add_argument("--world-seed", type=int, default=WORLD_SEED, help="seed of the pretraining world (default: %(default)s)")
+    p.add_argument("--world-scenes", type=int, default=WORLD_SCENES, help="scenes of the pretraining world (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=1, help="processes writing the world (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="weight-init and batch seed (default: %(default)s)")
+    p.add_argument("--save-every", type=int, default=d.save_every, help="steps between checkpoints (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--eval-data-root", default=None, help="dataset root to measure answer accuracy on")
+    p.add_argument("--eval-split", default="navtest", help="split of --eval-data-root (default: %(default)s)")
+    p.add_argument("--eval-only", action="store_true", help="skip training; evaluate OUT/train/model")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    try:
+        cfg = PretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                             save_every=args.save_every, threads=args.threads)
+        if args.world_seed == 0 and args.world is None:
+            raise ValueError("--world-seed 0 is the demo world's seed: pretraining must not see its navtest")
+        root = Path(args.world) if args.world else out / "world"
+        if args.world is None:
+            print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes)", flush=True)
+            write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers)
+        records = build_records(root, ("navtrain", "navtest"), out / "qa.jsonl")
+        print(f"== {len(records)} QA records ({out / 'qa.jsonl'})", flush=True)
+        model_dir = out / "train" / "model"
+        if not args.eval_only:
+            from .trainer import pretrain
+
+            model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None)
+            checksum = directory_checksum(model_dir)
+            (out / "train" / "model.sha256").write_text(checksum + "\n")
+            print(f"== saved {model_dir} (sha256 of its files: {checksum})", flush=True)
+        elif not (model_dir / "config.json").is_file():
+            raise ValueError(f"--eval-only: no trained model in {model_dir}")
+        if args.eval_data_root:
+            table = evaluate_model(model_dir, Path(args.eval_data_root), args.eval_split, records,
+                                   out / f"eval-{args.eval_split}.json")
+            print(f"\nteacher-forced answer accuracy on {args.eval_data_root} {args.eval_split}:\n")
+            print(format_accuracy(table))
+    except KeyboardInterrupt:
+        print("diffadapter-pretrain-vlm: interrupted; run it again to resume", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, KeyError) as err:
+        print(f"diffadapter-pretrain-vlm: error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""QA records of a world's scenes, and their encoding for the causal-LM loss.
+
+A record is one scene's current frame: ``{"token", "log_name", "image", "qa": [[type, answer], ...]}``, where
+``image`` is the CAM_F0 JPEG's path. `write_records` writes them as JSON lines (atomically); the ground truth
+comes from `navsim_bridge.facts.scene_facts`, so any OpenScene-format dataset root with maps works.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Dict, Iterable, List, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from .qa import QUESTION_TYPES, conversation, frame_qa
+
+IGNORE = -100  # label of tokens without loss
+
+
+def scene_records(data_root: str, split: str) -> List[dict]:
+    """Records of every scene of `split` below `data_root` (logs, maps and CAM_F0 file names)."""
+    from navsim_bridge.cache.mapview import load_road_map
+    from navsim_bridge.facts import scene_facts
+    from navsim_bridge.paths import resolve_paths
+    from navsim_bridge.scenes import SceneLoader, load_split
+
+    paths = resolve_paths(data_root=data_root)
+    split_info = load_split(split, paths.data_root, paths.devkit_root)
+    loader = SceneLoader.for_split_name(split, paths)
+    sensor_dir = paths.sensor_dir(split_info.data_split)
+    maps_root = str(paths.require_maps_root())
+    out = []
+    for token in loader.tokens:
+        window = loader.get_scene(token)
+        facts = scene_facts(window, load_road_map(maps_root, window.map_name))
+        image = sensor_dir / window.current_frame["cams"]["CAM_F0"]["data_path"]
+        out.append({"token": token, "log_name": window.log_name, "image": str(image),
+                    "qa": [list(pair) for pair in frame_qa(facts)]})
+    return out
+
+
+def write_records(path: Path, records: Iterable[dict]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as fh:
+        for rec in records:
+            fh.write(json.dumps(rec) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_records(path: Path) -> List[dict]:
+    try:
+        lines = Path(path).read_text().splitlines()
+        records = [json.loads(line) for line in lines if line.strip()]
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read QA records {path}: {exc}") from exc
+    for rec in records:
+        if not isinstance(rec, dict) or not {"image", "qa"} <= set(rec):
+            raise ValueError(f"{path}: a record lacks 'image' or 'qa'")
+    return records
+
+
+def load_image(path: str) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            return np.asarray(img.convert("RGB"))
+    except OSError as exc:
+        raise ValueError(f"cannot read camera image {path}: {exc}") from exc
+
+
+def answer_masks(input_ids: torch.Tensor, tokenizer, num_answers: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(labels (B, L), answer index (B, L)): labels are the token ids of every assistant answer (its text and
+    closing ``<|im_end|>``) and IGNORE elsewhere; answer index is the answer's position in its record's QA list
+    (-1 elsewhere)."""
+    start_id = tokenizer.convert_tokens_to_ids("<|im_start|>")
+    end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
+    header = tokenizer("assistant\n", add_special_tokens=False)["input_ids"]
+    labels = torch.full_like(input_ids, IGNORE)
+    which = torch.full_like(input_ids, -1)
+    for b, row in enumerate(input_ids.tolist()):
+        k = 0
+        for i, tok in enumerate(row):
+            if tok != start_id or row[i + 1:i + 1 + len(header)] != header:
+                continue
+            j = i + 1 + len(header)
+            end = row.index(end_id, j)
+            labels[b, j:end + 1] = input_ids[b, j:end + 1]
+            which[b, j:end + 1] = k
+            k += 1
+        if k != num_answers[b]:
+            raise ValueError(f"found {k} answers in sample {b}, expected {num_answers[b]}")
+    return labels, which
+
+
+def encode_batch(records: Sequence[dict], processor) -> Dict[str, torch.Tensor]:
+    """Processor outputs of a batch (right-padded) plus ``labels`` and ``answer_index``."""
+    texts = [conversation([tuple(p) for p in rec["qa"]])[0] for rec in records]
+    images = [load_image(rec["image"]) for rec in records]
+    enc = dict(processor(text=texts, images=images, return_tensors="pt", padding=True, padding_side="right"))
+    labels, which = answer_masks(enc["input_ids"], processor.tokenizer, [len(rec["qa"]) for rec in records])
+    enc["labels"], enc["answer_index"] = labels, which
+    return enc
+
+
+def majority_answers(records: Sequence[dict]) -> Dict[str, str]:
+    """The most frequent answer per question type (ties: alphabetical first)."""
+    counts: Dict[str, Dict[str, int]] = {q: {} for q in QUESTION_TYPES}
+    for rec in records:
+        for qtype, answer in rec["qa"]:
+            counts[qtype][answer] = counts[qtype].get(answer, 0) + 1
+    return {q: sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[0][0] for q, c in counts.items() if c}

@@ -1,0 +1,188 @@
+"""The mini-VLM's pretraining loop and its teacher-forced evaluation.
+
+Loss: Hugging Face's causal-LM cross-entropy (`Qwen3VLForConditionalGeneration(..., labels=...)`), with labels
+on the answer tokens only. Batches are drawn per step from ``default_rng([seed, step])`` (no sampler state), so
+a run resumed from a checkpoint draws exactly the batches an uninterrupted run draws. Checkpoints (model and
+optimizer weights, step) are written to a fresh folder and swapped in by rename; the loss log is truncated to
+the checkpoint's step on resume.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .data import encode_batch, majority_answers
+from .model import MiniVLMConfig, build_mini_vlm
+from .qa import QUESTION_TYPES
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    steps: int = 1200  # optimizer steps
+    batch_size: int = 8  # frames per step
+    lr: float = 2e-3  # peak learning rate (AdamW)
+    min_lr: float = 1e-4  # cosine floor
+    warmup_steps: int = 50
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0  # weight init and batch draws
+    save_every: int = 100  # steps between checkpoints
+    threads: Optional[int] = None  # torch CPU threads (None: torch's default)
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "save_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0 or self.min_lr < 0:
+            raise ValueError("lr must be > 0 and min_lr >= 0")
+
+
+def lr_at(cfg: PretrainConfig, step: int) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def batch_indices(seed: int, step: int, n: int, batch: int) -> np.ndarray:
+    return np.random.default_rng([seed, step]).choice(n, size=min(batch, n), replace=False)
+
+
+def _save_checkpoint(ckpt: Path, model, optimizer, step: int) -> None:
+    from safetensors.torch import save_file
+
+    tmp = ckpt.with_name(ckpt.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
+    torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+    (tmp / "state.json").write_text(json.dumps({"step": step}) + "\n")
+    old = ckpt.with_name(ckpt.name + ".old")
+    if ckpt.exists():
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(ckpt, old)
+    os.replace(tmp, ckpt)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _load_checkpoint(ckpt: Path, model, optimizer) -> int:
+    from safetensors.torch import load_file
+
+    for folder in (ckpt, ckpt.with_name(ckpt.name + ".old")):
+        if (folder / "state.json").is_file():
+            model.load_state_dict(load_file(str(folder / "model.safetensors")))
+            optimizer.load_state_dict(torch.load(folder / "optimizer.pt", weights_only=True))
+            return int(json.loads((folder / "state.json").read_text())["step"])
+    return 0
+
+
+def _read_log(path: Path, upto: int) -> List[dict]:
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["step"] < upto]
+
+
+def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainConfig(),
+             model_cfg: MiniVLMConfig = MiniVLMConfig(), progress: Optional[bool] = None) -> Path:
+    """Train on `records` for `cfg.steps` steps below `out` (resuming); returns the saved model directory."""
+    from tqdm.auto import tqdm
+
+    if not records:
+        raise ValueError("no QA records to pretrain on")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    model, processor = build_mini_vlm(model_cfg, cfg.seed)
+    model.train()
+    decay = [p for n, p in model.named_parameters() if p.dim() >= 2]
+    other = [p for n, p in model.named_parameters() if p.dim() < 2]
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                   {"params": other, "weight_decay": 0.0}], lr=cfg.lr)
+    ckpt = out / "checkpoint"
+    start = _load_checkpoint(ckpt, model, optimizer)
+    log_path = out / "losses.jsonl"
+    rows = _read_log(log_path, start)
+    log_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (out / "pretrain_config.json").write_text(json.dumps({"pretrain": asdict(cfg), "model": model_cfg.to_dict(),
+                                                          "records": len(records)}, indent=1) + "\n")
+    bar = tqdm(total=cfg.steps, initial=start, desc="pretrain", disable=progress is False)
+    with open(log_path, "a") as log:
+        for step in range(start, cfg.steps):
+            batch = [records[i] for i in batch_indices(cfg.seed, step, len(records), cfg.batch_size)]
+            enc = encode_batch(batch, processor)
+            enc.pop("answer_index")
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(cfg, step)
+            loss = model(**enc).loss
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            log.write(json.dumps({"step": step, "loss": round(float(loss), 6), "lr": lr_at(cfg, step)}) + "\n")
+            log.flush()
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+            if (step + 1) % cfg.save_every == 0 or step + 1 == cfg.steps:
+                _save_checkpoint(ckpt, model, optimizer, step + 1)
+    bar.close()
+    return save_model(model, processor, out / "model")
+
+
+def save_model(model, processor, directory: Path) -> Path:
+    """`save_pretrained` of the model (float32 safetensors) and the processor, written to a fresh folder."""
+    directory = Path(directory)
+    tmp = directory.with_name(directory.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    model.eval()
+    model.save_pretrained(tmp)
+    processor.save_pretrained(tmp)
+    if directory.exists():
+        shutil.rmtree(directory)
+    os.replace(tmp, directory)
+    return directory
+
+
+@torch.no_grad()
+def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int = 16,
+                    train_records: Optional[Sequence[dict]] = None) -> Dict[str, Dict[str, float]]:
+    """Teacher-forced exact-match accuracy per question type: an answer counts as right when the model's
+    next-token argmax equals every token of it (given the image, the earlier questions and the true earlier
+    answers). Beside it, the accuracy of always giving the majority answer of `train_records` (default: of
+    `records` themselves, an upper bound for that baseline)."""
+    model.eval()
+    hits = {q: 0 for q in QUESTION_TYPES}
+    totals = {q: 0 for q in QUESTION_TYPES}
+    for i in range(0, len(records), batch_size):
+        batch = list(records[i:i + batch_size])
+        enc = encode_batch(batch, processor)
+        labels, which = enc.pop("labels"), enc.pop("answer_index")
+        logits = model(**enc).logits  # (B, L, V)
+        pred = logits[:, :-1].argmax(-1)
+        target, idx = labels[:, 1:], which[:, 1:]
+        for b, rec in enumerate(batch):
+            for k, (qtype, _) in enumerate(rec["qa"]):
+                sel = idx[b] == k
+                hits[qtype] += int(bool((pred[b][sel] == target[b][sel]).all()))
+                totals[qtype] += 1
+    majority = majority_answers(train_records if train_records is not None else records)
+    base = {q: 0 for q in QUESTION_TYPES}
+    for rec in records:
+        for qtype, answer in rec["qa"]:
+            base[qtype] += int(majority.get(qtype) == answer)
+    return {q: {"n": totals[q], "accuracy": hits[q] / totals[q] if totals[q] else float("nan"),
+                "majority": base[q] / totals[q] if totals[q] else float("nan"),
+                "majority_answer": majority.get(q, "")} for q in QUESTION_TYPES}
