@@ -1,9 +1,11 @@
 """`diffadapter-demo`: the whole pipeline on the embedded default, on a CPU, in minutes.
 
 1. writes the synthetic world (OpenScene logs, rendered CAM_F0 JPEGs, nuPlan GPKG maps, navtrain / navtest);
-2. trains the tiny DiffAdapterVLA agent (tiny offline Qwen3-VL, K = 2 late layers) on synthetic navtrain with
-   `diffadapter-train`'s loop, and NAVSIM's ego-status MLP baseline on the same scenes;
-3. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agent, constant
+2. trains DiffAdapterVLA on the frozen mini driving-VLM (`diffadapter-pretrain-vlm`'s shipped model, pretrained
+   on a synthetic world of its own seed; K = 2 of its 6 layers) on synthetic navtrain with `diffadapter-train`'s
+   loop; the same model with the paper's final-cache interface (`interface="final_only"`: the adapters outside
+   the VLM, all reading its final layer); and NAVSIM's ego-status MLP baseline, all on the same scenes;
+3. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
    velocity, the ego-status MLP, log replay and PDM-Closed;
 4. prints one PDMS table, the loss curve and the BEV pictures' paths.
 
@@ -26,10 +28,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
-AGENTS = ("diffadapter", "constant_velocity", "ego_status_mlp", "log_replay", "pdm_closed")
-LABELS = {"diffadapter": "DiffAdapterVLA-tiny (trained)", "constant_velocity": "constant velocity",
-          "ego_status_mlp": "ego-status MLP (trained)", "log_replay": "log replay (privileged)",
-          "pdm_closed": "PDM-Closed (privileged)"}
+# (run name, pdms-eval agent): the two DiffAdapter runs share the agent class, their checkpoints differ
+AGENTS = (("diffadapter", "diffadapter"), ("final_cache", "diffadapter"), ("constant_velocity", "constant_velocity"),
+          ("ego_status_mlp", "ego_status_mlp"), ("log_replay", "log_replay"), ("pdm_closed", "pdm_closed"))
+LABELS = {"diffadapter": "DiffAdapterVLA (trained)", "final_cache": "final-cache, outside VLM (trained)",
+          "constant_velocity": "constant velocity", "ego_status_mlp": "ego-status MLP (trained)",
+          "log_replay": "log replay (privileged)", "pdm_closed": "PDM-Closed (privileged)"}
+MINI = "mini"  # the shipped pretrained mini driving-VLM (diffadapter_agent/pretrain/mini_vlm)
+
+
+def resolve_backbone(name: str) -> str:
+    """"mini" -> the shipped model directory; "tiny" and paths are returned as given."""
+    if name != MINI:
+        return name
+    from .pretrain import shipped_model_dir
+
+    return str(shipped_model_dir())
 
 
 @dataclass(frozen=True)
@@ -40,7 +54,8 @@ class DemoConfig:
     seed: int = 0
     image_width: int = 640  # [px] CAM_F0
     image_height: int = 360  # [px]
-    train_steps: int = 1500  # optimizer steps of the tiny agent
+    backbone: str = MINI  # "mini" (shipped pretrained mini-VLM), "tiny" (random toy VLM) or a model directory
+    train_steps: int = 1500  # optimizer steps of each DiffAdapter agent
     batch_size: int = 32
     lr: float = 2e-3
     min_lr: float = 1e-4
@@ -50,7 +65,6 @@ class DemoConfig:
     num_late_layers: int = 2  # K
     history_scale: float = 0.1  # history x, y in units of 10 m for the history encoder (see DiffAdapterAgent)
     ego_status_input: bool = True  # current velocity/acceleration/command as numbers into g_t (not in the paper)
-    train_minutes: float = 6.0  # wall-clock cap of the agent's training
     # share of navtrain logs held out for a validation loss; 0: the agent trains on all navtrain scenes, as the MLP
     val_fraction: float = 0.0
     mlp_epochs: int = 200
@@ -84,19 +98,29 @@ def write_world_stage(cfg: DemoConfig, data_root: Path) -> None:
           f"navtest {manifest['scenes']['navtest']} scenes")
 
 
-def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path) -> Path:
+def agent_settings(cfg: DemoConfig, interface: str = "inside") -> dict:
+    """`DiffAdapterAgent` keyword arguments of the demo's agents."""
+    model = {"adapter_dim": cfg.adapter_dim, "history_mlp_ratio": cfg.history_mlp_ratio,
+             "num_late_layers": cfg.num_late_layers, "ego_status_input": cfg.ego_status_input,
+             "interface": interface}
+    settings = {"seed": cfg.seed, "history_scale": cfg.history_scale, "model": model}
+    if cfg.backbone != "tiny":
+        model.update(adapter_heads=4, timestep_embed_dim=32)  # DiffAdapterConfig.tiny()'s, not the 8B paper's
+        settings["backbone"] = resolve_backbone(cfg.backbone)
+    return settings
+
+
+def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside") -> Path:
     from .train import TrainConfig, train
 
     result = train(TrainConfig(
         split="navtrain", data_root=str(data_root), exp_root=str(run_dir.parent.parent), out=str(run_dir),
         val_fraction=cfg.val_fraction,
-        max_steps=cfg.train_steps, max_minutes=cfg.train_minutes, batch_size=cfg.batch_size,
+        max_steps=cfg.train_steps, batch_size=cfg.batch_size,
         global_batch=cfg.batch_size, lr=cfg.lr, min_lr=cfg.min_lr, warmup_steps=cfg.warmup_steps,
         val_every=max(cfg.train_steps // 5, 1), pdms_every=-1, save_every=max(cfg.train_steps // 3, 1),
         log_every=25, memo_condition=True, seed=cfg.seed, progress=cfg.progress,
-        agent={"seed": cfg.seed, "history_scale": cfg.history_scale,
-               "model": {"adapter_dim": cfg.adapter_dim, "history_mlp_ratio": cfg.history_mlp_ratio,
-                         "num_late_layers": cfg.num_late_layers, "ego_status_input": cfg.ego_status_input}}))
+        agent=agent_settings(cfg, interface)))
     last = result.history[-1] if result.history else {}
     print(f"   {result.steps} steps, train loss {last.get('train_loss', float('nan')):.3f}, "
           + (f"val loss {last['val_loss']:.3f}" if "val_loss" in last else "no held-out logs")
@@ -127,9 +151,9 @@ def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints
     from navsim_bridge.evaluate import EvalConfig, evaluate
 
     summaries, pictures = {}, []
-    for name in AGENTS:
+    for name, agent in AGENTS:
         result = evaluate(EvalConfig(
-            split="navtest", agent=name, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
+            split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
             data_root=str(data_root), exp_root=str(exp_root), workers=cfg.workers,
             plots=cfg.plots if name == "diffadapter" else 0, progress=cfg.progress))
         summaries[LABELS[name]] = result.summary
@@ -147,14 +171,18 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     t = _stage(f"1/4 synthetic world -> {data_root}")
     write_world_stage(cfg, data_root)
     _done(t)
-    t = _stage("2/4 training the tiny DiffAdapterVLA agent on synthetic navtrain")
-    agent_run = train_agent_stage(cfg, data_root, out / "runs" / "diffadapter-tiny")
+    t = _stage(f"2/4 training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain")
+    agent_run = train_agent_stage(cfg, data_root, out / "runs" / "diffadapter")
+    _done(t)
+    t = _stage("2b/4 training the final-cache baseline (adapters outside the same frozen VLM)")
+    final_run = train_agent_stage(cfg, data_root, out / "runs" / "final-cache", interface="final_only")
     _done(t)
     t = _stage("3/4 training the ego-status MLP baseline on synthetic navtrain")
     mlp = train_mlp_stage(cfg, data_root, out / "runs" / "ego-status-mlp")
     _done(t)
     t = _stage("4/4 pdms-eval --split navtest for the trained agent and the baselines")
-    summaries, pictures = evaluate_stage(cfg, data_root, out, {"diffadapter": agent_run, "ego_status_mlp": mlp})
+    summaries, pictures = evaluate_stage(cfg, data_root, out, {"diffadapter": agent_run, "final_cache": final_run,
+                                                               "ego_status_mlp": mlp})
     _done(t)
     print("\nPDMS on synthetic navtest (percent):\n")
     print(format_summary_table(summaries))
@@ -175,10 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=d.out, help="output folder; re-running resumes (default: %(default)s)")
     p.add_argument("--scenes", type=int, default=d.scenes, help="scenes of the synthetic world (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="world and training seed (default: %(default)s)")
+    p.add_argument("--backbone", default=d.backbone,
+                   help="frozen VLM: 'mini' (the shipped pretrained mini driving-VLM), 'tiny' (the random toy "
+                        "VLM of the unit tests) or a Hugging Face model directory (default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps,
-                   help="optimizer steps of the tiny agent (default: %(default)s)")
-    p.add_argument("--train-minutes", type=float, default=d.train_minutes,
-                   help="wall-clock cap of the agent's training (default: %(default)s)")
+                   help="optimizer steps of each DiffAdapter agent (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate of the tiny agent (default: %(default)s)")
     p.add_argument("--workers", type=int, default=d.workers, help="pdms-eval worker processes (default: %(default)s)")
@@ -189,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, train_steps=args.train_steps,
-                     train_minutes=args.train_minutes, batch_size=args.batch_size, lr=args.lr, workers=args.workers,
+    cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, backbone=args.backbone,
+                     train_steps=args.train_steps, batch_size=args.batch_size, lr=args.lr, workers=args.workers,
                      plots=args.plots, progress=False if args.no_progress else None)
     try:
         run_demo(cfg)

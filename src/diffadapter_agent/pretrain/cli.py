@@ -3,15 +3,17 @@
 Stages, each kept under ``--out`` and resumed when the command runs again:
 
 1. ``world/``: the pretraining world (`navsim_bridge.synth`, seed ``--world-seed``, never the demo's seed 0);
-2. ``qa.jsonl``: one QA record per scene of its navtrain and navtest splits (ground truth from
-   `navsim_bridge.facts`);
+2. ``qa-navtrain.jsonl`` / ``qa-navtest.jsonl``: one QA record per scene of the world's splits (ground truth
+   from `navsim_bridge.facts`); pretraining reads navtrain only;
 3. ``train/``: the causal-LM pretraining (``losses.jsonl``, ``checkpoint/``);
 4. ``train/model/``: the result, an ordinary Hugging Face directory (config, safetensors, tokenizer, processor)
    that ``--backbone PATH`` loads like Cosmos-Reason2-8B.
 
-``--eval-data-root ROOT`` then measures teacher-forced answer accuracy per question type on that root's
-``--eval-split`` (e.g. the demo world's navtest) next to the majority answer of the pretraining records, and
-writes ``eval-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
+5. ``eval-navtest.json``: teacher-forced answer accuracy per question type on the world's navtest (held-out
+   logs) next to the majority answer of the pretraining records.
+
+``--eval-data-root ROOT`` measures the same on another root's ``--eval-split`` (e.g. the demo world's navtest)
+and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
 output with its defaults (docs/mini-vlm.md)::
 
     diffadapter-pretrain-vlm --out mini-vlm-pretrain
@@ -60,19 +62,17 @@ def directory_checksum(directory: Path) -> str:
     return digest.hexdigest()
 
 
-def evaluate_model(model_dir: Path, data_root: Path, split: str, train_records: Sequence[dict], out: Path) -> dict:
+def evaluate_model(model_dir: Path, records: Sequence[dict], train_records: Sequence[dict], out: Path) -> dict:
     from transformers import Qwen3VLForConditionalGeneration
 
     from ..backbone.processor import load_processor
-    from .data import scene_records
     from .trainer import answer_accuracy
 
     model = Qwen3VLForConditionalGeneration.from_pretrained(str(model_dir), dtype="float32")
     processor = load_processor(model_dir, local_files_only=True)
-    records = scene_records(str(data_root), split)
     table = answer_accuracy(model, processor, records, train_records=train_records)
-    out.write_text(json.dumps({"data_root": str(data_root), "split": split, "scenes": len(records),
-                               "per_question": table}, indent=1) + "\n")
+    out.write_text(json.dumps({"model": str(model_dir), "scenes": len(records), "per_question": table}, indent=1)
+                   + "\n")
     return table
 
 
@@ -119,8 +119,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.world is None:
             print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes)", flush=True)
             write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers)
-        records = build_records(root, ("navtrain", "navtest"), out / "qa.jsonl")
-        print(f"== {len(records)} QA records ({out / 'qa.jsonl'})", flush=True)
+        records = build_records(root, ("navtrain",), out / "qa-navtrain.jsonl")
+        print(f"== {len(records)} QA records ({out / 'qa-navtrain.jsonl'})", flush=True)
         model_dir = out / "train" / "model"
         if not args.eval_only:
             from .trainer import pretrain
@@ -131,10 +131,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"== saved {model_dir} (sha256 of its files: {checksum})", flush=True)
         elif not (model_dir / "config.json").is_file():
             raise ValueError(f"--eval-only: no trained model in {model_dir}")
+        held_out = build_records(root, ("navtest",), out / "qa-navtest.jsonl")
+        evaluations = [(out / "qa-navtest.jsonl", held_out, out / "eval-navtest.json")]
         if args.eval_data_root:
-            table = evaluate_model(model_dir, Path(args.eval_data_root), args.eval_split, records,
-                                   out / f"eval-{args.eval_split}.json")
-            print(f"\nteacher-forced answer accuracy on {args.eval_data_root} {args.eval_split}:\n")
+            other = Path(args.eval_data_root)
+            path = out / f"qa-{other.name}-{args.eval_split}.jsonl"
+            evaluations.append((path, build_records(other, (args.eval_split,), path),
+                                out / f"eval-{other.name}-{args.eval_split}.json"))
+        for source, eval_records, target in evaluations:
+            table = evaluate_model(model_dir, eval_records, records, target)
+            print(f"\nteacher-forced answer accuracy, {len(eval_records)} scenes of {source.name}:\n")
             print(format_accuracy(table))
     except KeyboardInterrupt:
         print("diffadapter-pretrain-vlm: interrupted; run it again to resume", file=sys.stderr)
