@@ -48,7 +48,7 @@ def demo_world(tmp_path_factory):
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
     root = tmp_path_factory.mktemp("demo_world")
-    write_world(root, WorldConfig(n_scenes=14, seed=4, frames_per_log=14, frames=FrameOptions(160, 90)))
+    write_world(root, WorldConfig(n_scenes=14, seed=4, frames_per_log=20, frames=FrameOptions(160, 90)))
     return root
 
 

@@ -81,7 +81,7 @@ def tiny_world(tmp_path_factory):
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
     root = tmp_path_factory.mktemp("pretrain_world")
-    write_world(root, WorldConfig(n_scenes=14, seed=3, frames_per_log=14, frames=FrameOptions(160, 90)))
+    write_world(root, WorldConfig(n_scenes=14, seed=3, frames_per_log=20, frames=FrameOptions(160, 90)))
     return root
 
 
@@ -122,3 +122,15 @@ def test_records_match_facts_and_resumed_training_matches_uninterrupted(tiny_wor
     for q, row in table.items():
         assert row["n"] == 4 and 0.0 <= row["accuracy"] <= 1.0
         assert row["majority"] == pytest.approx(np.mean([dict(r["qa"])[q] == majority[q] for r in records[:4]]))
+
+
+def test_command_rejects_bad_input_with_one_line(tmp_path, capsys):
+    from diffadapter_agent.pretrain.cli import main
+
+    assert main(["--out", str(tmp_path / "a"), "--world-seed", "0"]) == 1
+    assert "demo world's seed" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "b"), "--steps", "0"]) == 1
+    assert "steps must be >= 1" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "c"), "--world", str(tmp_path / "nowhere")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("diffadapter-pretrain-vlm: error:") and err.count("\n") == 1
