@@ -131,10 +131,11 @@ def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainC
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
-            log.write(json.dumps({"step": step, "loss": round(float(loss), 6), "lr": lr_at(cfg, step)}) + "\n")
+            value = float(loss.detach())
+            log.write(json.dumps({"step": step, "loss": round(value, 6), "lr": lr_at(cfg, step)}) + "\n")
             log.flush()
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3f}")
+            bar.set_postfix(loss=f"{value:.3f}")
             if (step + 1) % cfg.save_every == 0 or step + 1 == cfg.steps:
                 _save_checkpoint(ckpt, model, optimizer, step + 1)
     bar.close()
