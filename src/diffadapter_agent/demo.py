@@ -54,7 +54,9 @@ class DemoConfig:
     seed: int = 0
     image_width: int = 640  # [px] CAM_F0
     image_height: int = 360  # [px]
-    backbone: str = MINI  # "mini" (shipped pretrained mini-VLM), "tiny" (random toy VLM) or a model directory
+    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: still undertrained,
+    # see docs/mini-vlm.md) or a model directory
+    backbone: str = "tiny"
     train_steps: int = 1500  # optimizer steps of each DiffAdapter agent
     batch_size: int = 32
     lr: float = 2e-3
@@ -152,6 +154,8 @@ def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints
 
     summaries, pictures = {}, []
     for name, agent in AGENTS:
+        if name == "final_cache" and name not in checkpoints:
+            continue
         result = evaluate(EvalConfig(
             split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
             data_root=str(data_root), exp_root=str(exp_root), workers=cfg.workers,
@@ -174,15 +178,18 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     t = _stage(f"2/4 training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain")
     agent_run = train_agent_stage(cfg, data_root, out / "runs" / "diffadapter")
     _done(t)
-    t = _stage("2b/4 training the final-cache baseline (adapters outside the same frozen VLM)")
-    final_run = train_agent_stage(cfg, data_root, out / "runs" / "final-cache", interface="final_only")
-    _done(t)
+    checkpoints = {"diffadapter": agent_run}
+    if cfg.backbone != "tiny":  # reading a random VLM from outside says nothing about interfaces
+        t = _stage("2b/4 training the final-cache baseline (adapters outside the same frozen VLM)")
+        checkpoints["final_cache"] = train_agent_stage(cfg, data_root, out / "runs" / "final-cache",
+                                                       interface="final_only")
+        _done(t)
     t = _stage("3/4 training the ego-status MLP baseline on synthetic navtrain")
     mlp = train_mlp_stage(cfg, data_root, out / "runs" / "ego-status-mlp")
     _done(t)
     t = _stage("4/4 pdms-eval --split navtest for the trained agent and the baselines")
-    summaries, pictures = evaluate_stage(cfg, data_root, out, {"diffadapter": agent_run, "final_cache": final_run,
-                                                               "ego_status_mlp": mlp})
+    checkpoints["ego_status_mlp"] = mlp
+    summaries, pictures = evaluate_stage(cfg, data_root, out, checkpoints)
     _done(t)
     print("\nPDMS on synthetic navtest (percent):\n")
     print(format_summary_table(summaries))
@@ -204,8 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=d.scenes, help="scenes of the synthetic world (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="world and training seed (default: %(default)s)")
     p.add_argument("--backbone", default=d.backbone,
-                   help="frozen VLM: 'mini' (the shipped pretrained mini driving-VLM), 'tiny' (the random toy "
-                        "VLM of the unit tests) or a Hugging Face model directory (default: %(default)s)")
+                   help="frozen VLM: 'tiny' (the random toy VLM), 'mini' (the shipped pretrained mini driving-VLM, "
+                        "still undertrained; adds the final-cache baseline) or a Hugging Face model directory "
+                        "(default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps,
                    help="optimizer steps of each DiffAdapter agent (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step (default: %(default)s)")

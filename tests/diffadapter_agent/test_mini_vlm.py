@@ -58,9 +58,10 @@ def test_demo_agents_on_the_mini_vlm_are_reproducible_from_the_seed(demo_world, 
 
     from diffadapter_agent.demo import DemoConfig, train_agent_stage
 
-    cfg = DemoConfig(out=str(tmp_path), train_steps=3, batch_size=4, warmup_steps=1, progress=False)
+    cfg = DemoConfig(out=str(tmp_path), backbone="mini", train_steps=3, batch_size=4, warmup_steps=1, progress=False)
     runs = [train_agent_stage(cfg, demo_world, tmp_path / name / "runs" / "agent") for name in ("a", "b")]
-    other = train_agent_stage(DemoConfig(out=str(tmp_path), train_steps=3, batch_size=4, warmup_steps=1, seed=1,
+    other = train_agent_stage(DemoConfig(out=str(tmp_path), backbone="mini", train_steps=3, batch_size=4,
+                                         warmup_steps=1, seed=1,
                                          progress=False), demo_world, tmp_path / "c" / "runs" / "agent")
 
     def weights(run: Path) -> dict:
