@@ -88,11 +88,12 @@ else:
         def build_all_sensors(cls, include: Union[bool, List[int]] = True) -> "SensorConfig":
             return cls(**{f.name: include for f in fields(cls)})
 
-        def get_sensors_at_iteration(self, iteration: int) -> "SensorConfig":
+        def get_sensors_at_iteration(self, iteration: int) -> List[str]:
+            """Names of the sensors loaded at history frame `iteration` (as NAVSIM: a list, not a config)."""
             def at(value: Union[bool, List[int]]) -> bool:
                 return value if isinstance(value, bool) else iteration in value
 
-            return SensorConfig(**{f.name: at(getattr(self, f.name)) for f in fields(self)})
+            return [f.name for f in fields(self) if at(getattr(self, f.name))]
 
     @dataclass
     class Trajectory:

@@ -36,6 +36,7 @@ def test_interface_and_sensor_config(agent):
     assert agent.name() == "diffadapter" and agent.requires_scene is False
     config = agent.get_sensor_config()
     assert config.cam_f0 == [3] and config.cam_l0 is False and config.lidar_pc is False
+    assert config.get_sensors_at_iteration(3) == ["cam_f0"] and config.get_sensors_at_iteration(0) == []  # as NAVSIM
     assert [b.get_unique_name() for b in agent.get_feature_builders()] == ["diffadapter_features"]
     target = agent.get_target_builders()[0].compute_targets(NS(get_future_trajectory=lambda n: np.ones((n, 3))))
     assert target["trajectory"].shape == (8, 3) and target["trajectory"].dtype == torch.float32
