@@ -38,6 +38,7 @@ from navsim.planning.training.abstract_feature_target_builder import (  # noqa: 
 from diffadapter_agent import navsim_compat  # noqa: E402
 from diffadapter_agent.agent import DiffAdapterAgent  # noqa: E402
 from diffadapter_agent.diffusion import fit_pose_normalizer  # noqa: E402
+from pdms.csv_io import read_trajectories  # noqa: E402
 
 SCRIPTS = Path(navsim.__file__).resolve().parent / "planning" / "script"
 NAVSIM_COMMON = "pkg://navsim.planning.script.config.common"
@@ -127,8 +128,9 @@ def test_agent_is_a_navsim_agent_on_navsims_agent_input(checkpoint):
 
 
 def test_navsims_hydra_config_finds_and_instantiates_the_shipped_agent_config(checkpoint):
+    # (navmini: NAVSIM's navtest / navtrain scene filters take minutes to parse)
     overrides = [_searchpath(), "agent=diffadapter_agent", f"agent.checkpoint_path={checkpoint}", "agent.seed=7",
-                 "experiment_name=x"]
+                 "train_test_split=navmini", "experiment_name=x"]
     cfg = _compose("navsim.planning.script.config.pdm_scoring", "default_run_pdm_score", overrides)
     assert cfg.agent._target_ == "diffadapter_agent.agent.DiffAdapterAgent"
     # every key of the shipped config is a constructor argument
@@ -139,7 +141,7 @@ def test_navsims_hydra_config_finds_and_instantiates_the_shipped_agent_config(ch
     assert agent._seed == 7 and agent._checkpoint_path == str(checkpoint)
     # the training entry point finds it too
     cfg = _compose("navsim.planning.script.config.training", "default_training",
-                   [_searchpath(), "agent=diffadapter_agent", "train_test_split=navtrain", "experiment_name=x"])
+                   [_searchpath(), "agent=diffadapter_agent", "train_test_split=navmini", "experiment_name=x"])
     assert cfg.agent._target_ == "diffadapter_agent.agent.DiffAdapterAgent"
 
 
@@ -149,11 +151,11 @@ def test_navsims_hydra_config_finds_and_instantiates_the_shipped_agent_config(ch
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    """The tiny synthetic world with CAM_F0 images (navtest = 6 scenes), written by this NAVSIM environment."""
+    """A two-log synthetic world with CAM_F0 images (navtest: one log, 5 scenes), written in this environment."""
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
     root = tmp_path_factory.mktemp("navsim-real-world")
-    write_world(root, WorldConfig(n_scenes=24, seed=0, frames=FrameOptions(160, 90)))
+    write_world(root, WorldConfig(n_scenes=10, frames_per_log=18, seed=0, frames=FrameOptions(160, 90)))
     return root
 
 
@@ -203,15 +205,14 @@ def test_run_pdm_score_with_diffadapter_agent_equals_pdms_eval(world, checkpoint
                       "--data-root", str(world), "--exp-root", str(exp), "--out", str(ours), "--batch-size", "1",
                       "--no-progress"]) == 0
     our_rows = pd.read_csv(ours / "scores.csv", index_col=0).iloc[:-1].set_index("token")
-    our_trajs = pd.read_csv(ours / "trajectories.csv")
+    our_trajs = read_trajectories(ours / "trajectories.csv").trajectories  # exact repr floats
 
     tokens = yaml.safe_load((world / "splits" / "navtest.yaml").read_text())["tokens"]
-    assert len(tokens) == 6
+    assert len(tokens) == 5
     assert sorted(navsim_rows.index) == sorted(our_rows.index) == sorted(navsim_trajs) == sorted(tokens)
     assert navsim_rows["valid"].all() and our_rows["valid"].all()
-    for token in tokens:
-        poses = our_trajs[our_trajs["token"] == token].sort_values("step")[["x", "y", "heading"]].to_numpy()
-        np.testing.assert_array_equal(navsim_trajs[token], poses, err_msg=f"trajectory of {token}")
+    for token in tokens:  # bit for bit: same AgentInput, same noise seed, same model
+        np.testing.assert_array_equal(navsim_trajs[token], our_trajs[token], err_msg=f"trajectory of {token}")
     columns = [c for c in navsim_rows.columns if c != "valid"]
     np.testing.assert_allclose(our_rows.loc[navsim_rows.index, columns].to_numpy(float),
                                navsim_rows[columns].to_numpy(float), rtol=0, atol=1e-6)
