@@ -41,6 +41,10 @@ from diffadapter_agent.diffusion import fit_pose_normalizer  # noqa: E402
 from pdms.csv_io import read_trajectories  # noqa: E402
 
 SCRIPTS = Path(navsim.__file__).resolve().parent / "planning" / "script"
+# NAVSIM v2 agents take a trajectory sampling; v2 renamed the caching key and scores navtest in one stage (EPDMS)
+NAVSIM_V2 = "trajectory_sampling" in inspect.signature(NavsimAbstractAgent.__init__).parameters
+CACHE_KEY = "metric_cache_path" if NAVSIM_V2 else "cache.cache_path"
+SCORE_SCRIPT = "run_pdm_score_one_stage.py" if NAVSIM_V2 else "run_pdm_score.py"
 NAVSIM_COMMON = "pkg://navsim.planning.script.config.common"
 AGENT_CONFIGS = "pkg://diffadapter_agent.configs"
 HERE = Path(__file__).resolve().parent
@@ -190,9 +194,9 @@ def test_run_pdm_score_with_diffadapter_agent_equals_pdms_eval(world, checkpoint
            "PYTHONPATH": os.pathsep.join([str(HERE), str(SRC), os.environ.get("PYTHONPATH", "")])}
     common = [_searchpath(f"file://{configs}"), "train_test_split=synth_navtest", "worker=sequential"]
     navsim_cache = exp / "navsim_metric_cache"
-    _run_script("run_metric_caching.py", [*common, f"cache.cache_path={navsim_cache}"], env)
+    _run_script("run_metric_caching.py", [*common, f"{CACHE_KEY}={navsim_cache}"], env)
     record = tmp_path / "navsim_trajectories.jsonl"
-    _run_script("run_pdm_score.py", [*common, "agent=diffadapter_agent",
+    _run_script(SCORE_SCRIPT, [*common, "agent=diffadapter_agent",
                                      "agent._target_=navsim_recorder.RecordingDiffAdapterAgent",
                                      f"+agent.record_path={record}", f"agent.checkpoint_path={checkpoint}",
                                      f"metric_cache_path={navsim_cache}", "experiment_name=navsim_run"], env)
@@ -213,6 +217,8 @@ def test_run_pdm_score_with_diffadapter_agent_equals_pdms_eval(world, checkpoint
     assert navsim_rows["valid"].all() and our_rows["valid"].all()
     for token in tokens:  # bit for bit: same AgentInput, same noise seed, same model
         np.testing.assert_array_equal(navsim_trajs[token], our_trajs[token], err_msg=f"trajectory of {token}")
+    if NAVSIM_V2:
+        return  # v2 scores EPDMS; pdms-eval the v1.1 PDMS
     columns = [c for c in navsim_rows.columns if c != "valid"]
     np.testing.assert_allclose(our_rows.loc[navsim_rows.index, columns].to_numpy(float),
                                navsim_rows[columns].to_numpy(float), rtol=0, atol=1e-6)
