@@ -22,7 +22,7 @@ NUM_HISTORY_FRAMES = 4  # t = -1.5, -1.0, -0.5, 0.0 s; index 3 is the current fr
 NUM_POSES = 8  # output poses at 0.5 s spacing: t = 0.5 ... 4.0 s
 POSE_INTERVAL_S = 0.5  # [s]
 
-try:  # pragma: no cover - runs where navsim + nuplan-devkit are installed (tests/diffadapter_agent/test_navsim_real.py)
+try:  # pragma: no cover - runs where navsim + nuplan-devkit are installed (test_navsim_real.py)
     from navsim.agents.abstract_agent import AbstractAgent as _NavsimAbstractAgent
     from navsim.common.dataclasses import SensorConfig as _NavsimSensorConfig
     from navsim.common.dataclasses import Trajectory as _NavsimTrajectory
