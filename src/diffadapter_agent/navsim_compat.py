@@ -22,7 +22,7 @@ NUM_HISTORY_FRAMES = 4  # t = -1.5, -1.0, -0.5, 0.0 s; index 3 is the current fr
 NUM_POSES = 8  # output poses at 0.5 s spacing: t = 0.5 ... 4.0 s
 POSE_INTERVAL_S = 0.5  # [s]
 
-try:  # pragma: no cover - exercised only where navsim + nuplan-devkit are installed
+try:  # pragma: no cover - runs where navsim + nuplan-devkit are installed (test_navsim_real.py)
     from navsim.agents.abstract_agent import AbstractAgent as _NavsimAbstractAgent
     from navsim.common.dataclasses import SensorConfig as _NavsimSensorConfig
     from navsim.common.dataclasses import Trajectory as _NavsimTrajectory
@@ -88,11 +88,12 @@ else:
         def build_all_sensors(cls, include: Union[bool, List[int]] = True) -> "SensorConfig":
             return cls(**{f.name: include for f in fields(cls)})
 
-        def get_sensors_at_iteration(self, iteration: int) -> "SensorConfig":
+        def get_sensors_at_iteration(self, iteration: int) -> List[str]:
+            """Names of the sensors loaded at history frame `iteration` (as NAVSIM: a list, not a config)."""
             def at(value: Union[bool, List[int]]) -> bool:
                 return value if isinstance(value, bool) else iteration in value
 
-            return SensorConfig(**{f.name: at(getattr(self, f.name)) for f in fields(self)})
+            return [f.name for f in fields(self) if at(getattr(self, f.name))]
 
     @dataclass
     class Trajectory:
