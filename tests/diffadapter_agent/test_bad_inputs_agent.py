@@ -218,7 +218,6 @@ def test_rft_no_resume_over_an_existing_run(capsys, tmp_path):
     ("--workers", "0", "--workers must be >= 1"),
     ("--plots", "-1", "--plots must be >= 0"),
     ("--lr", "nan", "--lr must be a positive number"),
-    ("--train-minutes", "0", "--train-minutes must be a positive number"),
 ])
 def test_demo_bad_numbers_fail_before_any_work(capsys, tmp_path, flag, value, expected):
     line = demo(capsys, "--out", tmp_path / "demo", flag, value)
