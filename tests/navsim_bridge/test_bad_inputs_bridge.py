@@ -616,7 +616,7 @@ KILLER = textwrap.dedent("""
         killing(parallel, "write_results_csv")
     elif where == "trajectories":
         killing(ev, "write_trajectories")
-    ev.evaluate(ev.EvalConfig(split="minitest", agent="test_bad_inputs:CountingAgent", data_root=data_root,
+    ev.evaluate(ev.EvalConfig(split="minitest", agent="test_bad_inputs_bridge:CountingAgent", data_root=data_root,
                               cache_dir=cache_dir, out=out, build_missing_caches=False, batch_size=1,
                               flush_interval_s=0.0, progress=False))
 """)
@@ -692,7 +692,7 @@ def test_sigkill_of_the_parent_ends_its_workers(mini_root, caches, tmp_path):
     env = _subprocess_env(log, sleep=2.0)
     cmd = [sys.executable, "-m", "navsim_bridge.evaluate_cli", "--split", "minitest", "--data-root", str(mini_root),
            "--cache-dir", str(caches), "--out", str(tmp_path / "o"), "--no-build-caches", "--no-progress",
-           "--agent", "test_bad_inputs:CountingAgent", "--workers", "2", "--batch-size", "1"]
+           "--agent", "test_bad_inputs_bridge:CountingAgent", "--workers", "2", "--batch-size", "1"]
     parent = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: set[int] = set()
     try:

@@ -356,7 +356,7 @@ def test_bad_config_override(tmp_path, capsys, scenes, case):
 # ---------------------------------------------------------------------------------------------- options
 
 
-def raising_loader(path):  # used through --loader test_bad_inputs:raising_loader
+def raising_loader(path):  # used through --loader test_bad_inputs_pdms:raising_loader
     raise RuntimeError("the cache server is down")
 
 
@@ -373,9 +373,9 @@ OPTION_CASES = {
     "loader_not_importable": (["--loader", "no_such_module:load"], ("--loader no_such_module:load: cannot import",)),
     "loader_attribute_missing": (["--loader", "json:no_such_function"], ("cannot import",)),
     "loader_returns_a_non_list": (["--loader", "builtins:len"], ("cannot load scenes",)),
-    "loader_raises": (["--loader", "test_bad_inputs:raising_loader"],
+    "loader_raises": (["--loader", "test_bad_inputs_pdms:raising_loader"],
                       ("the scene loader raised RuntimeError: the cache server is down",)),
-    "loader_items_without_token": (["--loader", "test_bad_inputs:tokenless_loader"],
+    "loader_items_without_token": (["--loader", "test_bad_inputs_pdms:tokenless_loader"],
                                    ("an item without a string token",)),
 }
 
