@@ -204,6 +204,15 @@ def score_proposals(scene: Scene, states: np.ndarray, config: PDMSConfig = PDMSC
     return _result(scene.token, m, ep, slice(None), config, details)
 
 
+def scene_and_candidates(item: Scenario | tuple[Scene, np.ndarray]) -> tuple[Scene, np.ndarray]:
+    """One item of a batch: a ``Scenario`` (its stored candidate) or a ``(scene, candidates)`` pair."""
+    if isinstance(item, Scenario):
+        if item.candidate is None:
+            raise ScenarioError(f"scenario {item.token}: no candidate to score")
+        return item.scene, item.candidate
+    return item
+
+
 def _check_candidates(token: str, candidates: np.ndarray) -> np.ndarray:
     cand = np.asarray(candidates, dtype=np.float64)
     if cand.ndim == 2:
@@ -301,12 +310,7 @@ def score_batch(
         candidates.clear()
 
     for item in items:
-        if isinstance(item, Scenario):
-            if item.candidate is None:
-                raise ScenarioError(f"scenario {item.token}: no candidate to score")
-            scene, cand = item.scene, item.candidate
-        else:
-            scene, cand = item
+        scene, cand = scene_and_candidates(item)
         cand = _check_candidates(scene.token, cand)
         pending.append((scene, len(cand) + 1))
         candidates.append(cand)

@@ -29,7 +29,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import shapely
 
-from .api import _check_candidates, _proposal_poses, simulate
+from .api import _check_candidates, _proposal_poses, scene_and_candidates, simulate
 from .config import EPDMSConfig
 from .geometry import CENTER, ONCOMING_TRAFFIC, closed_ring, ego_areas, ego_coords
 from .interpolation import candidate_poses_to_global, principal_value
@@ -395,13 +395,7 @@ def score_epdms_batch(items: Iterable[Scenario | tuple[Scene, np.ndarray]],
     """EPDMS of many scenes, EC included: ``Scenario`` items (their stored candidate) or (scene, candidates)."""
     results = []
     for item in items:
-        if isinstance(item, Scenario):
-            if item.candidate is None:
-                raise ScenarioError(f"scenario {item.token}: no candidate to score")
-            scene, cand = item.scene, item.candidate
-        else:
-            scene, cand = item
-        results.append(score_epdms(scene, cand, config))
+        results.append(score_epdms(*scene_and_candidates(item), config))
     return add_extended_comfort(results, config)
 
 
