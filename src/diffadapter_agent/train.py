@@ -219,23 +219,22 @@ class PDMSProbe:
     @classmethod
     def build(cls, cache: FeatureCache, entries: Sequence[CacheEntry], n: int, paths: Any, split: Any,
               cache_dir: Path) -> "PDMSProbe":
-        from navsim_bridge.cache import store as cache_store
-        from navsim_bridge.evaluate import build_caches, missing_caches, scoring_scene_from_cache
+        from navsim_bridge.cache.reader import ScoringCache
+        from navsim_bridge.cache.runner import build_caches
 
         picked = [entries[i] for i in np.linspace(0, len(entries) - 1, num=min(n, len(entries))).round().astype(int)]
         picked = list(dict.fromkeys(picked))
         per_log: Dict[str, List[str]] = {}
         for e in picked:
             per_log.setdefault(e.log_name, []).append(e.token)
-        missing = missing_caches(cache_dir, per_log)
+        missing = ScoringCache(cache_dir).missing(per_log)
         if missing:
             build_caches(paths, split, cache_dir, missing, workers=1)
-        scenes, kept = [], []
+        reader, scenes, kept = ScoringCache(cache_dir, log_capacity=1), [], []
         for log_name, tokens in per_log.items():
-            cached = cache_store.cached_tokens(cache_dir, log_name)
             for token in tokens:
-                if token in cached:
-                    scenes.append(scoring_scene_from_cache(cached, token, cache_dir))
+                if token in reader.log(log_name):
+                    scenes.append(reader.scene(token, log_name))
                     kept.append(CacheEntry(log_name, token))
         return cls(FeatureDataset(cache, kept, in_memory=True), scenes)
 

@@ -12,7 +12,8 @@ ego y -> left). Drawn, bottom to top:
 * the ego box at t0 (black).
 
 The title carries the sub-scores NC, DAC, TTC, C, EP and the PDMS. Input is the interchange scenario dict of
-the scoring cache (`shared/spec/scenario-format.md`), so this module does not depend on scorer internals.
+the scoring cache (`docs/scenario-format.md`) plus the scores and simulated states the caller computed
+(`pdms-eval --plots`: `navsim_bridge.evaluate.render_plots`); this module only draws.
 """
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from pdms.results import PDMS, REPORT_KEYS
+
 EGO_FRONT = 4.049  # [m] rear axle -> front bumper (Chrysler Pacifica)
 EGO_REAR = 1.127  # [m] rear axle -> rear bumper
 EGO_WIDTH = 2.297  # [m]
@@ -31,7 +34,6 @@ LANE_TYPES = ("LANE", "LANE_CONNECTOR")
 AGENT_COLORS = {"vehicle": "#1f5fbf", "pedestrian": "#e08a00", "bicycle": "#e08a00"}
 STATIC_COLOR = "#555555"
 STEPS_PER_S = 10  # observation and simulation run at 10 Hz
-SCORE_LABELS = (("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("C", "comfort"), ("EP", "ep"), ("PDMS", "score"))
 
 
 def to_ego(xy: np.ndarray, ego_pose: Sequence[float]) -> np.ndarray:
@@ -91,7 +93,7 @@ def _view_box(points: Sequence[np.ndarray], margin: float = 12.0, min_half: floa
 
 def score_title(scores: Mapping[str, float]) -> str:
     """'NC 1.00 · DAC 1.00 · ... · PDMS 0.87' from a mapping with keys nc, dac, ttc, comfort, ep, score."""
-    return " · ".join(f"{label} {float(scores[key]):.2f}" for label, key in SCORE_LABELS if key in scores)
+    return " · ".join(f"{PDMS.label(key)} {float(scores[key]):.2f}" for key in REPORT_KEYS if key in scores)
 
 
 def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: np.ndarray,
@@ -180,43 +182,3 @@ def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: 
     plt.close(fig)
     os.replace(tmp, out)
     return out
-
-
-# ------------------------------------------------------------------------------------------------ pdms-eval
-
-
-def pick_plot_tokens(rows: Sequence[Mapping], k: int, chosen: Sequence[str] = ()) -> list[tuple[str, str]]:
-    """(token, label) pairs: the chosen tokens, then the k best and the k worst valid tokens by score."""
-    picked: dict[str, str] = {t: "chosen" for t in chosen}
-    valid = [r for r in rows if r["valid"] and not math.isnan(r["score"])]
-    ranked = sorted(valid, key=lambda r: (r["score"], r["token"]))
-    for label, group in (("worst", ranked[:k]), ("best", ranked[::-1][:k])):
-        for r in group:
-            picked.setdefault(r["token"], label)
-    return list(picked.items())
-
-
-def render_plots(folder: Path, rows: Sequence[Mapping], trajectories: Mapping[str, np.ndarray], cache_dir: Path,
-                 per_log: Mapping[str, Sequence[str]], k: int, chosen: Sequence[str], title: str) -> list[Path]:
-    """BEV pictures of the chosen, best and worst tokens (re-scored with details from the saved trajectories)."""
-    from .cache import store as cache_store
-    from .evaluate import EvaluationError, _scene_from_dict, _score, cached_scenario
-
-    log_of = {t: log for log, tokens in per_log.items() for t in tokens}
-    unknown = [t for t in chosen if t not in log_of]
-    if unknown:
-        raise EvaluationError(f"--plot-token {unknown[0]} is not a token of this split")
-    written = []
-    for rank, (token, label) in enumerate(pick_plot_tokens(rows, k, chosen)):
-        if token not in trajectories:
-            continue  # failed token: nothing to draw
-        scenario = cached_scenario(cache_store.cached_tokens(cache_dir, log_of[token]), token, cache_dir)
-        scene = _scene_from_dict(scenario)
-        poses = np.asarray(trajectories[token], dtype=np.float64)
-        result = _score(scene, poses, details=True)
-        scores = {key: float(getattr(result, key)[0]) for key in ("nc", "dac", "ttc", "comfort", "ep", "score")}
-        simulated = result.details.sim_states[-1] if result.details is not None else None  # candidate = last
-        path = folder / f"{rank:02d}_{label}_{token}.png"
-        render_bev(path, scenario, poses, simulated, scores, title=f"{title} · {label} · {token}")
-        written.append(path)
-    return written

@@ -5,6 +5,11 @@ Pipeline (per log, in one process, a pool of worker processes, or Ray actors):
     split -> scene windows of the log -> AgentInput (sensors the agent asks for) ──► agent (batched) ──► (B, 8, 3)
                                      └─► scoring cache (pdms.Scene; built first where missing) ──► pdms.score ──► row
 
+This module is the driver: it plans per-log tasks, runs them on a backend and keeps the result files. The
+scoring caches are read by `cache.reader.ScoringCache` and built by `cache.runner.build_caches`; the rows and
+the metric names come from `pdms.results`, incremental writing, run records and resuming from `pdms.resume`;
+`bev` draws the pictures that `render_plots` scores.
+
 Outputs in `--out` (default `<exp_root or .>/pdms_eval/<agent>-<split>`):
 
     scores.csv         NAVSIM v1.1's result CSV (index column, token, valid, 7 metrics, `average` row last)
@@ -16,7 +21,7 @@ Outputs in `--out` (default `<exp_root or .>/pdms_eval/<agent>-<split>`):
 
 Resuming: rows are kept in memory and the CSVs are rewritten atomically (temporary file + `os.replace`) every
 few seconds and at the end, the side files (trajectories, failures) before `scores.csv`. A restarted run keeps
-the rows of `scores.csv` that are whole and have their side-file entry (`read_resume_state`) and scores the
+the rows of `scores.csv` that are whole and have their side-file entry (`pdms.resume.read_resume_state`) and scores the
 rest, so a kill at any moment loses no finished token and scores none twice. Failed tokens stay failed (their
 rows are kept) - delete the folder to retry.
 
@@ -37,22 +42,21 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from pdms.csv_io import invalid_row, read_results_csv, read_trajectories, write_trajectories
-from pdms.parallel import IncrementalResults, mean_metrics, result_rows
+import pdms
+from pdms.csv_io import write_trajectories
+from pdms.parallel import die_with_parent
+from pdms.results import PDMS, REPORT_KEYS, invalid_row, mean_metrics, result_rows
+from pdms.resume import (IncrementalResults, ResumeError, check_run_identity, read_resume_state,
+                         write_failures)
 
-from .cache import store as cache_store
 from .agent_registry import AgentSpec
+from .bev import render_bev
+from .cache.reader import ScoringCache, check_scoring_scene
+from .cache.runner import build_caches
 from .paths import DataPaths, resolve_paths
 from .scenes import SceneLoader, Split, load_split
 
-SUMMARY_COLUMNS = (  # (short name, result column)
-    ("NC", "no_at_fault_collisions"),
-    ("DAC", "drivable_area_compliance"),
-    ("TTC", "time_to_collision_within_bound"),
-    ("C", "comfort"),
-    ("EP", "ego_progress"),
-    ("PDMS", "score"),
-)
+SUMMARY_COLUMNS = PDMS.labelled(REPORT_KEYS)  # (short name, result column): NC, DAC, TTC, C, EP, PDMS
 CAMERA_ATTRS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
 
 
@@ -140,56 +144,6 @@ class PrivilegedScene:
         return getattr(self.window, name)
 
 
-# ------------------------------------------------------------------------------------------------ scoring caches
-
-
-def cached_scenario(cached: Mapping[str, Any], token: str, cache_dir: Path) -> dict:
-    """The interchange dict of `token` from its log's cache (token -> dict or encoded JSON line)."""
-    if token not in cached:
-        raise KeyError(f"token {token} has no scoring cache in {cache_dir}")
-    value = cached[token]
-    return json.loads(value) if isinstance(value, str) else value
-
-
-def scoring_scene_from_cache(cached: Mapping[str, Any], token: str, cache_dir: Path) -> Any:
-    """The `pdms.Scene` of `token` from its log's cache."""
-    from pdms import scene_from_dict
-
-    return scene_from_dict(cached_scenario(cached, token, cache_dir))
-
-
-def missing_caches(cache_dir: Path, per_log: Mapping[str, Sequence[str]], strict: bool = False) -> list[str]:
-    """Tokens of `per_log` without a scoring cache in `cache_dir`.
-
-    `strict`: an unreadable cache file (corrupt, truncated, a directory) raises CacheStoreError naming it;
-    otherwise its tokens count as missing (building rewrites the file).
-    """
-    missing = []
-    for log_name, tokens in per_log.items():
-        have = cache_store.cached_tokens(cache_dir, log_name, strict=strict)
-        missing.extend(t for t in tokens if t not in have)
-    return missing
-
-
-def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequence[str], workers: int,
-                 progress: bool | None = None) -> dict[str, str]:
-    """Build the scoring caches of `tokens` with the bridge's metric caching (`navsim-bridge cache`).
-
-    Returns token -> reason for every scene whose cache could not be built (it is scored as invalid).
-    """
-    from .cache.runner import build_split_cache
-
-    if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
-        raise EvaluationError(f"scoring-cache folder {cache_dir} is not a directory")
-    summary = build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(), cache_dir,
-                                workers=workers, tokens=list(tokens), progress=progress is not False)
-    if summary.failures:
-        token, log_name, error = summary.failures[0]
-        print(f"pdms-eval: {len(summary.failures)} scoring cache(s) could not be built (they are scored as "
-              f"invalid), e.g. {token} ({log_name}): {error}")
-    return {token: error for token, _, error in summary.failures}
-
-
 # ------------------------------------------------------------------------------------------------ one worker
 
 
@@ -222,7 +176,7 @@ class Worker:
         self.agent = spec.build()
         self.split = split
         self.paths = paths
-        self.cache_dir = cache_dir
+        self.cache = ScoringCache(cache_dir, log_capacity=1, strict=True)  # a task holds tokens of one log
         self.batch_size = batch_size
         self.requires_scene = bool(getattr(self.agent, "requires_scene", False))
         self.cameras, self.camera_frames = camera_request(self.agent.get_sensor_config(),
@@ -235,9 +189,9 @@ class Worker:
                                max_scenes=None)
         loader = SceneLoader(self.paths.log_dir(self.split.data_split), scene_filter,
                              self.paths.sensor_dir(self.split.data_split))
-        cached = cache_store.cached_tokens(self.cache_dir, task.log_name, strict=True)  # token -> interchange dict
+        self.cache.log(task.log_name)  # an unreadable cache file fails the task here, naming the file
         for i in range(0, len(task.tokens), self.batch_size):
-            self._run_batch(loader, cached, task.tokens[i:i + self.batch_size], task.log_name, result)
+            self._run_batch(loader, task.tokens[i:i + self.batch_size], task.log_name, result)
         result.seconds = time.perf_counter() - start
         return result
 
@@ -248,15 +202,14 @@ class Worker:
         result.failures.append({"token": token, "log_name": log_name, "stage": stage,
                                 "error": f"{type(err).__name__}: {err}{where}"})
 
-    def _run_batch(self, loader: SceneLoader, cached: Mapping[str, dict], tokens: Sequence[str], log_name: str,
-                   result: TaskResult) -> None:
+    def _run_batch(self, loader: SceneLoader, tokens: Sequence[str], log_name: str, result: TaskResult) -> None:
         ready: list[tuple[str, Any, Any, Any]] = []  # token, agent input, scene for the agent, scoring scene
         for token in tokens:
             stage = "load"
             try:
                 window = loader.get_scene(token)
-                scenario = cached_scenario(cached, token, self.cache_dir)
-                scoring_scene = _scene_from_dict(scenario)
+                scenario = self.cache.scenario(token, log_name)
+                scoring_scene = check_scoring_scene(pdms.scene_from_dict(scenario))
                 stage = "agent_input"
                 agent_input = window.get_agent_input(loader.sensor_blobs_path, camera_names=self.cameras,
                                                      camera_frames=self.camera_frames)
@@ -315,46 +268,8 @@ def _check_poses(poses: Any, count: int) -> np.ndarray:
     return array
 
 
-MAP_REACH_M = 200.0  # [m] caches hold the drivable map within 100 m (a square) of the ego: farther = broken
-
-
-class ScoringSceneError(ValueError):
-    """A scoring cache that would score every trajectory 0 for a reason unrelated to the trajectory."""
-
-
-def check_scoring_scene(scene: Any) -> None:
-    """Refuse a scoring scene whose map cannot judge the ego: an empty map, or an ego far from every map object.
-
-    Either would give DAC 0 (PDMS 0) for any trajectory, a silent zero; typical causes are a map file that
-    does not cover the log and poses in other units or another frame than the map (e.g. km vs m, local vs UTM).
-    """
-    if not scene.map_objects:
-        raise ScoringSceneError(f"scoring cache of {scene.token}: the map is empty (no drivable-area polygon); "
-                                f"every trajectory would fail drivable-area compliance")
-    import shapely
-
-    x, y = (float(v) for v in scene.ego.rear_axle[:2])
-    ego = shapely.Point(x, y)
-    distance = min(float(shapely.distance(ego, obj.polygon)) for obj in scene.map_objects)
-    if not distance <= MAP_REACH_M:
-        far = f"{distance / 1000:.0f} km" if distance >= 10_000 else f"{distance:.0f} m"
-        raise ScoringSceneError(f"scoring cache of {scene.token}: the ego at ({x:.1f}, {y:.1f}) is {far} from the "
-                                f"nearest map polygon (a cache holds the map within 100 m); the poses and the map "
-                                f"disagree on units or frame")
-
-
-def _scene_from_dict(scenario: dict) -> Any:
-    from pdms import scene_from_dict
-
-    scene = scene_from_dict(scenario)
-    check_scoring_scene(scene)
-    return scene
-
-
 def _score(scoring_scene: Any, poses: np.ndarray, details: bool = False) -> Any:
-    from pdms import score
-
-    return score(scoring_scene, poses[None], details=details)
+    return pdms.score(scoring_scene, poses[None], details=details)
 
 
 # Per-process worker for the process-pool backend.
@@ -366,8 +281,6 @@ def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Pa
     """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
     (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
     import multiprocessing as mp
-
-    from pdms.parallel import die_with_parent
 
     if parent_pid is not None:
         die_with_parent(parent_pid)
@@ -503,40 +416,6 @@ def _run_identity(cfg: EvalConfig, spec: AgentSpec) -> dict[str, Any]:
             "split": cfg.split, "max_scenes": cfg.max_scenes}
 
 
-def _check_run_file(out: Path, identity: dict[str, Any]) -> None:
-    run_file = out / "run.json"
-    if run_file.exists():
-        try:
-            previous = json.loads(run_file.read_text())
-        except json.JSONDecodeError:
-            raise EvaluationError(f"{run_file} is corrupt; delete {out} to start over") from None
-        if previous != identity:
-            diff = {k: (previous.get(k), identity.get(k)) for k in identity if previous.get(k) != identity.get(k)}
-            raise EvaluationError(f"{out} holds results of another run (differs in {diff}); "
-                                  f"use another --out or delete the folder")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = run_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(identity, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, run_file)
-
-
-def _read_failures(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    import pandas as pd
-
-    return pd.read_csv(path, dtype=str, keep_default_na=False).to_dict("records")
-
-
-def _write_failures(path: Path, failures: Sequence[dict]) -> None:
-    import pandas as pd
-
-    tmp = path.with_suffix(".tmp")
-    pd.DataFrame(list(failures), columns=["token", "log_name", "stage", "error"]).to_csv(tmp, index=False)
-    os.replace(tmp, path)
-
-
 def summarize(rows: Sequence[Mapping]) -> dict[str, Any]:
     """Means of the metrics over the valid rows (NAVSIM's average row), plus counts."""
     means = mean_metrics(rows)
@@ -558,95 +437,6 @@ def format_summary_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
         cells = "  ".join(f"{100 * s[k]:6.1f}" if not math.isnan(s[k]) else f"{'nan':>6}" for k, _ in SUMMARY_COLUMNS)
         lines.append(f"{name:<{width}}  {cells}  {s['valid']}/{s['scenes']}")
     return "\n".join(lines)
-
-
-@dataclass
-class ResumeState:
-    """What an earlier run in the same `--out` finished: rows, trajectories and failures of the same tokens."""
-
-    rows: list[dict]  # NAVSIM result rows of finished tokens
-    trajectories: dict[str, np.ndarray]  # token -> (8, 3) of every valid finished row
-    failures: list[dict]  # one entry per invalid finished row
-    dropped: list[str]  # tokens found in scores.csv but not finished consistently (scored again)
-
-
-class _ResultFiles(IncrementalResults):
-    """`IncrementalResults` that writes the side files (trajectories, failures) *before* `scores.csv`.
-
-    A resume trusts `scores.csv` only where the side files agree with it (see `read_resume_state`), so a kill at
-    any point between the writes leaves a folder that resumes exactly: nothing lost, nothing duplicated.
-    """
-
-    def __init__(self, *args: Any, write_side_files: Any, **kwargs: Any):
-        super().__init__(*args, **kwargs)
-        self._write_side_files = write_side_files
-
-    def flush(self) -> None:
-        self._write_side_files()
-        super().flush()
-
-
-def _strip_torn_line(path: Path) -> str | None:
-    """Cut a last line that has no newline (a file torn while written by something else); returns that line."""
-    data = path.read_bytes()
-    if not data or data.endswith(b"\n"):
-        return None
-    cut = data.rfind(b"\n") + 1
-    tmp = path.with_suffix(".torn.tmp")
-    tmp.write_bytes(data[:cut])
-    os.replace(tmp, path)
-    return data[cut:].decode("utf-8", "replace")
-
-
-def read_resume_state(out: Path, wanted: set[str]) -> ResumeState:
-    """The finished tokens of `out` (restricted to `wanted`) with their trajectories and failures.
-
-    A row of `scores.csv` counts as finished only when it is whole and its side-file entry exists: a valid row
-    needs finite metrics and a trajectory in `trajectories.csv`, an invalid row a line in `failures.csv`. Any
-    other row (torn, NaN metrics, side entry missing) is dropped and scored again; side entries of tokens
-    that are not finished are dropped too, so the rewritten files hold each token once.
-    """
-    from pdms.csv_io import AVERAGE_TOKEN, METRIC_COLUMNS, TrajectoryCSVError
-
-    csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
-    dropped: list[str] = []
-    rows: list[dict] = []
-    if csv_path.exists():
-        if not csv_path.is_file():
-            raise EvaluationError(f"{csv_path} is not a file")
-        torn = _strip_torn_line(csv_path)
-        torn_token = torn.split(",")[1] if torn and torn.count(",") >= 1 else torn
-        if torn_token and torn_token != AVERAGE_TOKEN:
-            dropped.append(torn_token)
-        try:
-            rows = [r for r in read_results_csv(csv_path) if r["token"] in wanted] if csv_path.stat().st_size else []
-        except TrajectoryCSVError as err:
-            raise EvaluationError(f"cannot resume from {csv_path}: {err}; delete {out} to start over") from None
-    trajectories: dict[str, np.ndarray] = {}
-    if traj_path.exists():
-        try:
-            trajectories = dict(read_trajectories(traj_path).trajectories)
-        except TrajectoryCSVError:
-            trajectories = {}  # unreadable: every valid row is scored again
-    try:
-        failures = {f["token"]: f for f in _read_failures(fail_path)}
-    except Exception:  # noqa: BLE001 - an unreadable side file only means those tokens are scored again
-        failures = {}
-    kept: list[dict] = []
-    for row in rows:
-        if row["valid"]:
-            whole = all(not math.isnan(row[c]) for c in METRIC_COLUMNS)
-            ok = whole and row["token"] in trajectories
-        else:
-            ok = row["token"] in failures
-        (kept if ok else dropped).append(row if ok else row["token"])
-    done = {r["token"] for r in kept}
-    return ResumeState(
-        rows=kept,
-        trajectories={t: p for t, p in trajectories.items() if t in done},
-        failures=[failures[r["token"]] for r in kept if not r["valid"]],
-        dropped=[t for t in dropped if t],
-    )
 
 
 def _check_out_dir(out: Path) -> None:
@@ -671,10 +461,12 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     order = [t for tokens in per_log.values() for t in tokens]
     if not order:
         raise EvaluationError(f"split {split.name!r} selects no scenes")
-    _check_run_file(out, _run_identity(cfg, spec))
-
     csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
-    resume = read_resume_state(out, set(order))
+    try:
+        check_run_identity(out, _run_identity(cfg, spec))
+        resume = read_resume_state(csv_path, traj_path, fail_path, set(order))
+    except ResumeError as err:
+        raise EvaluationError(str(err)) from None
     if resume.dropped:
         print(f"pdms-eval: {len(resume.dropped)} row(s) of {csv_path} are torn or lack their trajectory/failure "
               f"entry (e.g. {resume.dropped[0]}); they are scored again", file=sys.stderr)
@@ -682,7 +474,7 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     todo = {log: [t for t in tokens if t not in done] for log, tokens in per_log.items()}
     todo = {log: tokens for log, tokens in todo.items() if tokens}
 
-    missing = missing_caches(cache_dir, todo, strict=not cfg.build_missing_caches)
+    missing = ScoringCache(cache_dir, strict=not cfg.build_missing_caches).missing(todo)
     cache_failures: dict[str, str] = {}
     if missing:
         if not cfg.build_missing_caches:
@@ -700,9 +492,10 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
 
     def write_side_files() -> None:
         write_trajectories(traj_path, trajectories)
-        _write_failures(fail_path, failures)
+        write_failures(fail_path, failures)
 
-    store = _ResultFiles(csv_path, order, resume.rows, cfg.flush_interval_s, write_side_files=write_side_files)
+    # side files first: a resume trusts scores.csv only where they agree with it (see pdms.resume)
+    store = IncrementalResults(csv_path, order, resume.rows, cfg.flush_interval_s, before_flush=write_side_files)
     if failed_rows:
         store.add(failed_rows)
     skip = done | set(cache_failures)
@@ -730,8 +523,43 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     os.replace(tmp, summary_path)
     plots = []
     if cfg.plots or cfg.plot_tokens:
-        from .bev import render_plots
-
-        plots = render_plots(out / "bev", rows, trajectories, cache_dir, per_log, cfg.plots, cfg.plot_tokens,
-                             title=f"{cfg.agent} on {split.name}")
+        plots = render_plots(out / "bev", rows, trajectories, ScoringCache(cache_dir, log_capacity=1), per_log,
+                             cfg.plots, cfg.plot_tokens, title=f"{cfg.agent} on {split.name}")
     return EvalResult(out, csv_path, rows, summary, plots, skipped=len(done))
+
+
+# ------------------------------------------------------------------------------------------------ pictures
+
+
+def pick_plot_tokens(rows: Sequence[Mapping], k: int, chosen: Sequence[str] = ()) -> list[tuple[str, str]]:
+    """(token, label) pairs: the chosen tokens, then the k best and the k worst valid tokens by score."""
+    picked: dict[str, str] = {t: "chosen" for t in chosen}
+    valid = [r for r in rows if r["valid"] and not math.isnan(r["score"])]
+    ranked = sorted(valid, key=lambda r: (r["score"], r["token"]))
+    for label, group in (("worst", ranked[:k]), ("best", ranked[::-1][:k])):
+        for r in group:
+            picked.setdefault(r["token"], label)
+    return list(picked.items())
+
+
+def render_plots(folder: Path, rows: Sequence[Mapping], trajectories: Mapping[str, np.ndarray], cache: ScoringCache,
+                 per_log: Mapping[str, Sequence[str]], k: int, chosen: Sequence[str], title: str) -> list[Path]:
+    """BEV pictures of the chosen, best and worst tokens, each re-scored with details from its saved trajectory
+    (the simulated states are drawn; the scores equal the rows')."""
+    log_of = {t: log for log, tokens in per_log.items() for t in tokens}
+    unknown = [t for t in chosen if t not in log_of]
+    if unknown:
+        raise EvaluationError(f"--plot-token {unknown[0]} is not a token of this split")
+    written = []
+    for rank, (token, label) in enumerate(pick_plot_tokens(rows, k, chosen)):
+        if token not in trajectories:
+            continue  # failed token: nothing to draw
+        scenario = cache.scenario(token, log_of[token])
+        poses = np.asarray(trajectories[token], dtype=np.float64)
+        result = _score(check_scoring_scene(pdms.scene_from_dict(scenario)), poses, details=True)
+        scores = {key: float(getattr(result, key)[0]) for key in REPORT_KEYS}
+        simulated = result.details.sim_states[-1] if result.details is not None else None  # candidate = last
+        path = folder / f"{rank:02d}_{label}_{token}.png"
+        render_bev(path, scenario, poses, simulated, scores, title=f"{title} · {label} · {token}")
+        written.append(path)
+    return written

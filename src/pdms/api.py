@@ -25,20 +25,9 @@ from .metrics import (
     raw_progress,
     time_to_collision_within_bound,
 )
+from .results import result_rows
 from .rollout import simulate as _simulate
 from .scenario import CANDIDATE_POSES, Scenario, Scene, ScenarioError, build_lookups
-
-COLUMNS = (
-    "token",
-    "valid",
-    "no_at_fault_collisions",
-    "drivable_area_compliance",
-    "ego_progress",
-    "time_to_collision_within_bound",
-    "comfort",
-    "driving_direction_compliance",
-    "score",
-)
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,21 +103,12 @@ class PDMSResult:
 
     def rows(self, token: str | None = None) -> list[dict]:
         """One dict per trajectory with NAVSIM's CSV columns (``token`` defaults to the scene token)."""
-        tok = self.token if token is None else token
-        return [
-            {
-                "token": tok,
-                "valid": True,
-                "no_at_fault_collisions": float(self.nc[g]),
-                "drivable_area_compliance": float(self.dac[g]),
-                "ego_progress": float(self.ep[g]),
-                "time_to_collision_within_bound": float(self.ttc[g]),
-                "comfort": float(self.comfort[g]),
-                "driving_direction_compliance": float(self.ddc[g]),
-                "score": float(self.score[g]),
-            }
-            for g in range(len(self))
-        ]
+        return result_rows(self, [self.token if token is None else token] * len(self))
+
+    def score_with(self, config: PDMSConfig) -> np.ndarray:
+        """The PDMS (G,) of these sub-scores aggregated with ``config``'s weights (e.g. evaluation weights for
+        a result scored with reward weights: the sub-scores, EP included, do not depend on the weights)."""
+        return pdm_score(self.nc, self.dac, self.ep, self.ttc, self.comfort, self.ddc, config)
 
 
 def simulate(initial_state: np.ndarray, poses: np.ndarray, config: PDMSConfig = PDMSConfig()) -> np.ndarray:

@@ -30,11 +30,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, invalid_row,
-                         read_results_csv, read_trajectories)
-from pdms.parallel import (IncrementalResults, ResumeError, ScoreItem, ScoringAborted, check_resume,
-                           fingerprint, iter_scores, mean_metrics, resolve_workers, run_record_path,
-                           write_fingerprint)
+from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, read_results_csv,
+                         read_trajectories)
+from pdms.parallel import ScoreItem, ScoringAborted, iter_scores, resolve_workers
+from pdms.results import PDMS, invalid_row, mean_metrics
+from pdms.resume import (IncrementalResults, ResumeError, check_resume, fingerprint, run_record_path,
+                         write_fingerprint)
 
 PROBLEM_KINDS = {
     "unknown_token": "trajectory for an unknown token (no row)",
@@ -44,11 +45,7 @@ PROBLEM_KINDS = {
     "scoring_error": "scoring raised (invalid row)",
 }
 CONFIG_ALIASES = {"ep_weight": "progress_weight", "dd_weight": "driving_direction_weight"}
-SUMMARY_METRICS = (  # (label, result column)
-    ("NC", "no_at_fault_collisions"), ("DAC", "drivable_area_compliance"),
-    ("DDC", "driving_direction_compliance"), ("TTC", "time_to_collision_within_bound"),
-    ("C", "comfort"), ("EP", "ego_progress"), ("PDMS", "score"),
-)
+SUMMARY_METRICS = PDMS.labelled(("nc", "dac", "ddc", "ttc", "comfort", "ep", "score"))  # (label, result column)
 
 
 class CLIError(Exception):

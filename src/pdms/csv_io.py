@@ -16,7 +16,7 @@ line and the token, and that token's trajectory is rejected as a whole. Only a f
 (missing, empty, unknown header) raises :class:`TrajectoryCSVError`.
 
 Result files follow NAVSIM v1.1's ``run_pdm_score.py`` exactly: the pandas index column, the columns of
-:data:`RESULT_COLUMNS`, invalid rows with NaN metrics and a final ``average`` row (numeric means skipping NaN,
+:data:`RESULT_COLUMNS` (:data:`pdms.results.PDMS`), invalid rows with NaN metrics and a final ``average`` row (numeric means skipping NaN,
 ``valid`` = all rows valid).
 """
 
@@ -37,15 +37,15 @@ from typing import IO, Iterator, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from .api import COLUMNS
+from .results import PDMS
 
 NUM_POSES = 8  # poses per trajectory (0.5 s .. 4.0 s)
 LONG_COLUMNS = ("token", "step", "x", "y", "heading")
 WIDE_COLUMNS = ("token",) + tuple(f"{c}{k}" for k in range(1, NUM_POSES + 1) for c in ("x", "y", "heading"))
 
-RESULT_COLUMNS = COLUMNS  # NAVSIM's result columns, defined once in pdms.api
-METRIC_COLUMNS = RESULT_COLUMNS[2:]
-AVERAGE_TOKEN = "average"  # token of the appended mean row, as NAVSIM writes it
+RESULT_COLUMNS = PDMS.columns  # NAVSIM v1.1's result columns (token, valid, metrics)
+METRIC_COLUMNS = PDMS.metric_columns
+AVERAGE_TOKEN = PDMS.average_token  # token of the appended mean row, as NAVSIM writes it ("average")
 
 _UNNAMED_INDEX = re.compile(r"^(unnamed: ?0)?$")
 
@@ -331,11 +331,6 @@ def write_trajectories(path: str | os.PathLike, trajectories: Mapping[str, np.nd
         else:
             writer.writerow([token, *(repr(float(v)) for v in array.reshape(-1))])
     atomic_write_text(Path(path), buffer.getvalue())
-
-
-def invalid_row(token: str) -> dict:
-    """The row NAVSIM writes for a token that could not be scored: valid=False, NaN metrics."""
-    return {"token": token, "valid": False, **{c: math.nan for c in METRIC_COLUMNS}}
 
 
 def results_frame(rows: Sequence[Mapping]) -> pd.DataFrame:

@@ -21,7 +21,6 @@ has no predecessor among the scored ones.
 
 from __future__ import annotations
 
-import math
 import weakref
 from dataclasses import dataclass, field, replace
 from typing import Iterable, Sequence
@@ -38,19 +37,15 @@ from .metrics import (drivable_area_compliance, driving_direction_compliance, no
 from .metrics.comfort import EXTENDED_COMFORT_TERMS, comfort_terms_v2, extended_comfort_rms
 from .metrics.lane_keeping import lane_keeping
 from .metrics.traffic_light import traffic_light_compliance
+from .results import EPDMS, mean_metrics, result_rows
 from .scenario import Observation, Scenario, ScenarioError, Scene
 from .scene_v2 import PastHuman
 
 METRICS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")  # per-scene metrics, filter order
 MULTIPLIERS = ("nc", "dac", "ddc", "tlc")
 WEIGHTED = ("ep", "ttc", "lk", "hc", "ec")
-COLUMNS = (  # NAVSIM v2 one-stage result CSV
-    "token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-    "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
-    "history_comfort", "two_frame_extended_comfort", "score",
-)
-COLUMN_OF = dict(zip(("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score"), COLUMNS[2:]))
-AVERAGE_TOKEN = "average_all_frames"  # the mean row of the one-stage CSV
+COLUMNS = EPDMS.columns  # NAVSIM v2 one-stage result CSV
+AVERAGE_TOKEN = EPDMS.average_token  # the mean row of the one-stage CSV ("average_all_frames")
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,10 +126,7 @@ class EPDMSResult:
 
     def rows(self, token: str | None = None) -> list[dict]:
         """One dict per candidate with NAVSIM v2's one-stage CSV columns."""
-        tok = self.token if token is None else token
-        return [{"token": tok, "valid": True,
-                 **{COLUMN_OF[m]: float(getattr(self, m)[g]) for m in (*METRICS, "ec", "score")}}
-                for g in range(len(self))]
+        return result_rows(self, [self.token if token is None else token] * len(self), EPDMS)
 
 
 def _weighted_average(ep, ttc, lk, hc, ec, weights) -> np.ndarray:
@@ -401,11 +393,7 @@ def score_epdms_batch(items: Iterable[Scenario | tuple[Scene, np.ndarray]],
 
 def mean_row(rows: Sequence[dict]) -> dict:
     """The ``average_all_frames`` row: column means skipping NaN (invalid rows carry NaN)."""
-    out: dict = {"token": AVERAGE_TOKEN, "valid": all(r["valid"] for r in rows)}
-    for col in COLUMNS[2:]:
-        values = [r[col] for r in rows if r.get(col) is not None and not math.isnan(r[col])]
-        out[col] = float(np.mean(values)) if values else math.nan
-    return out
+    return {"token": AVERAGE_TOKEN, "valid": all(r["valid"] for r in rows), **mean_metrics(rows, EPDMS)}
 
 
 __all__ = ["AVERAGE_TOKEN", "COLUMNS", "EPDMSProposalMetrics", "EPDMSResult", "EXTENDED_COMFORT_TERMS",

@@ -20,15 +20,9 @@ import pandas as pd
 
 from .csv_io import atomic_write_text, read_trajectories
 from .epdms import AVERAGE_TOKEN, COLUMNS, add_extended_comfort, mean_row, score_epdms
+from .results import EPDMS, invalid_row
 
-SUMMARY = (("NC", "no_at_fault_collisions"), ("DAC", "drivable_area_compliance"),
-           ("DDC", "driving_direction_compliance"), ("TLC", "traffic_light_compliance"), ("EP", "ego_progress"),
-           ("TTC", "time_to_collision_within_bound"), ("LK", "lane_keeping"), ("HC", "history_comfort"),
-           ("EC", "two_frame_extended_comfort"), ("EPDMS", "score"))
-
-
-def invalid_row(token: str) -> dict:
-    return {"token": token, "valid": False, **{c: math.nan for c in COLUMNS[2:]}}
+SUMMARY = EPDMS.labelled()  # (label, column) of every metric, NC ... EC, EPDMS
 
 
 def format_epdms_csv(rows: Sequence[dict]) -> str:
@@ -67,7 +61,7 @@ def run_epdms(args: argparse.Namespace) -> int:
             result = score_epdms(item.scene, item.candidates, config)
         except (ValueError, ArithmeticError) as exc:
             problems.append(Problem(item.token, "scoring_error", f"token {item.token}: {exc}"))
-            rows_of[item.token] = [invalid_row(t) for t in item.tokens()]
+            rows_of[item.token] = [invalid_row(t, EPDMS) for t in item.tokens()]
             continue
         results.append(result)
         result_tokens.append(item.tokens())
@@ -78,7 +72,7 @@ def run_epdms(args: argparse.Namespace) -> int:
     for result, tokens in zip(results, result_tokens):
         rows_of[result.token] = [{**row, "token": tok} for row, tok in zip(result.rows(), tokens)]
     for row in plan.invalid_rows:
-        rows_of[row["token"]] = [invalid_row(row["token"])]
+        rows_of[row["token"]] = [invalid_row(row["token"], EPDMS)]
     rows = [row for token in plan.order for row in rows_of.get(token, [])]
     seconds = time.perf_counter() - start
     out.parent.mkdir(parents=True, exist_ok=True)

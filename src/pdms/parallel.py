@@ -11,16 +11,12 @@ A scene whose scoring raises becomes ``valid=False`` rows (NaN metrics, as NAVSI
 error message in :attr:`ItemResult.error` (a failing chunk is rescored scene by scene to find it); one bad scene
 never aborts a run.
 
-:class:`IncrementalResults` rewrites the NAVSIM result CSV atomically (temporary file + ``os.replace``) every few
-seconds while results arrive, so an interrupted run leaves a valid CSV behind; ``pdms-score`` resumes from it by
-skipping the tokens already present.
+:func:`pdms.results.result_rows` turns each result into NAVSIM rows; writing them and resuming is
+:mod:`pdms.resume`'s job.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import math
 import multiprocessing as mp
 import os
 import signal
@@ -32,22 +28,11 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from pdms.csv_io import METRIC_COLUMNS, atomic_write_text, invalid_row, write_results_csv
-
-# PDMResult attribute -> NAVSIM result column.
-RESULT_FIELDS = {
-    "nc": "no_at_fault_collisions",
-    "dac": "drivable_area_compliance",
-    "ep": "ego_progress",
-    "ttc": "time_to_collision_within_bound",
-    "comfort": "comfort",
-    "ddc": "driving_direction_compliance",
-    "score": "score",
-}
+from .results import invalid_row, result_rows
 
 ScoreFn = Callable[..., Any]  # score(scene, candidates (G, 8, 3), config=...) -> object with (G,) arrays
 BatchFn = Callable[..., Sequence[Any]]  # score_batch([(scene, candidates), ...], config=...) -> one result each
@@ -82,17 +67,6 @@ class ItemResult:
     rows: list[dict]
     error: str | None
     seconds: float  # wall time of the score call in the worker (batched chunk: this scene's equal share)
-
-
-def result_rows(result: Any, tokens: Sequence[str]) -> list[dict]:
-    """NAVSIM result rows from a PDMResult-like object holding (G,) arrays nc, dac, ep, ttc, comfort, ddc, score."""
-    columns = {col: np.asarray(getattr(result, attr), dtype=np.float64).reshape(-1)
-               for attr, col in RESULT_FIELDS.items()}
-    for col, values in columns.items():
-        if len(values) != len(tokens):
-            raise ValueError(f"scorer returned {len(values)} values of {col} for {len(tokens)} candidates")
-    return [{"token": token, "valid": True, **{col: float(columns[col][g]) for col in METRIC_COLUMNS}}
-            for g, token in enumerate(tokens)]
 
 
 def _default_score_fn() -> ScoreFn:
@@ -296,123 +270,3 @@ def _terminate(pool: ProcessPoolExecutor) -> None:
 def score_items(items: Sequence[ScoreItem], **kwargs) -> list[ItemResult]:
     """All results of :func:`iter_scores` as a list (input order)."""
     return list(iter_scores(items, **kwargs))
-
-
-class IncrementalResults:
-    """A NAVSIM result CSV kept on disk while rows arrive.
-
-    ``order``: the tokens in the order the final file should list them (tokens not in it go last, in arrival
-    order). ``existing``: rows kept from an earlier run. Every :meth:`add` stores rows; the file is rewritten
-    atomically when ``flush_interval_s`` has passed since the last write (and at least 20 times the last write's
-    duration, so that rewriting a large file never takes more than about 5 % of a run; 0 = at every add), and
-    always by :meth:`flush`.
-    ``on_flush`` is called after each write (e.g. to write a problems report alongside).
-    """
-
-    def __init__(self, path: str | os.PathLike, order: Sequence[str], existing: Sequence[Mapping] = (),
-                 flush_interval_s: float = 5.0, on_flush: Callable[[], None] | None = None):
-        self.path = Path(path)
-        self.flush_interval_s = flush_interval_s  # s between automatic rewrites
-        self.on_flush = on_flush
-        self._rank = {token: i for i, token in enumerate(order)}
-        self._rows: dict[str, dict] = {}
-        for row in existing:
-            self._rows[row["token"]] = dict(row)
-        self._last_flush = time.monotonic()
-        self._last_write_s = 0.0  # [s] duration of the last write
-        self.writes = 0
-
-    def __contains__(self, token: str) -> bool:
-        return token in self._rows
-
-    def add(self, rows: Sequence[Mapping]) -> None:
-        for row in rows:
-            if row["token"] in self._rows:
-                raise ValueError(f"token {row['token']}: scored twice in one result file")
-            self._rows[row["token"]] = dict(row)
-        wait = self.flush_interval_s and max(self.flush_interval_s, 20.0 * self._last_write_s)  # 0: every add
-        if time.monotonic() - self._last_flush >= wait:
-            self.flush()
-
-    def rows(self) -> list[dict]:
-        """The rows in final order: tokens of ``order`` first (in that order), then the others."""
-        arrival = {token: i for i, token in enumerate(self._rows)}
-        late = len(self._rank)
-        return sorted(self._rows.values(),
-                      key=lambda r: (self._rank.get(r["token"], late), arrival[r["token"]]))
-
-    def flush(self) -> None:
-        start = time.monotonic()
-        write_results_csv(self.path, self.rows())
-        self._last_flush = time.monotonic()
-        self._last_write_s = self._last_flush - start
-        self.writes += 1
-        if self.on_flush is not None:
-            self.on_flush()
-
-
-def mean_metrics(rows: Sequence[Mapping]) -> dict[str, float]:
-    """Mean of each metric over the rows, skipping NaN (NaN if no row has a value) — the average row's values."""
-    means = {}
-    for column in METRIC_COLUMNS:
-        values = [r[column] for r in rows if r.get(column) is not None and not math.isnan(r[column])]
-        means[column] = float(np.mean(values)) if values else math.nan
-    return means
-
-
-# ----------------------------------------------------------------------------------------------- resuming
-
-
-class ResumeError(ValueError):
-    """An existing result file cannot be resumed safely (unknown or different inputs)."""
-
-
-def run_record_path(out: str | os.PathLike) -> Path:
-    """The sidecar that records which inputs produced ``out`` (``results.csv`` -> ``results.csv.run``, a JSON
-    document; not named ``.json`` so that a scene loader reading the same folder does not take it for a scene)."""
-    out = Path(out)
-    return out.with_name(out.name + ".run")
-
-
-def fingerprint(scene_paths: Sequence[str], tokens: Sequence[str], trajectories: str | None, config: Any,
-                loader: str) -> dict:
-    """What a run's results depend on: the scene paths and the tokens loaded from them (in order), the content
-    of the trajectory file, the scorer config and the scene loader.
-
-    Scene files are identified by their tokens, not by content or modification time: caches are big, and
-    unrelated files in a scene folder (logs, this run's own outputs) must not block a resume.
-    """
-    traj = None
-    if trajectories is not None:
-        traj_path = Path(trajectories).resolve()
-        traj = {"path": str(traj_path), "sha256": hashlib.sha256(traj_path.read_bytes()).hexdigest()}
-    token_digest = hashlib.sha256("\n".join(tokens).encode()).hexdigest()
-    return {"format": "pdms-score-run", "version": 1, "scenes": [str(Path(p).resolve()) for p in scene_paths],
-            "scene_count": len(tokens), "scene_tokens_sha256": token_digest, "trajectories": traj,
-            "config": repr(config), "loader": loader}
-
-
-def write_fingerprint(out: str | os.PathLike, stamp: dict) -> None:
-    atomic_write_text(run_record_path(out), json.dumps(stamp, indent=1) + "\n")
-
-
-def check_resume(out: str | os.PathLike, stamp: dict, mode: bool | None) -> bool:
-    """Whether to keep the rows of an existing ``out``.
-
-    mode True: keep them whenever ``out`` exists; False: never; None: keep them if the run record next to
-    ``out`` matches ``stamp``, raise ResumeError if ``out`` exists without a matching record.
-    """
-    out = Path(out)
-    if not out.exists() or mode is False:
-        return False
-    if mode:
-        return True
-    record = run_record_path(out)
-    try:
-        previous = json.loads(record.read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):  # missing, unreadable or not a run record
-        previous = None
-    if previous == stamp:
-        return True
-    why = "has no run record" if previous is None else "was produced from other inputs or settings"
-    raise ResumeError(f"{out} exists and {why}; pass --resume to keep its rows or --no-resume to overwrite it")

@@ -601,7 +601,7 @@ class CountingAgent:
 KILLER = textwrap.dedent("""
     import os, signal, sys
     import navsim_bridge.evaluate as ev
-    import pdms.parallel as parallel
+    import pdms.resume as resume
 
     where, cache_dir, data_root, out = sys.argv[1:5]
 
@@ -613,7 +613,7 @@ KILLER = textwrap.dedent("""
         setattr(module, name, wrapper)
 
     if where == "scores":
-        killing(parallel, "write_results_csv")
+        killing(resume, "write_results_csv")
     elif where == "trajectories":
         killing(ev, "write_trajectories")
     ev.evaluate(ev.EvalConfig(split="minitest", agent="test_bad_inputs_bridge:CountingAgent", data_root=data_root,

@@ -17,6 +17,7 @@ import pytest
 
 import pdms
 import pdms.parallel
+import pdms.results
 from pdms.cli import main
 from pdms.csv_io import METRIC_COLUMNS, read_results_csv, write_results_csv, write_trajectories
 
@@ -49,7 +50,7 @@ def expected(scenarios) -> dict[str, dict]:
     rows = {}
     for item in scenarios:
         result = pdms.score(item.scene, np.asarray(item.candidate)[None])
-        rows[item.scene.token] = pdms.parallel.result_rows(result, [item.scene.token])[0]
+        rows[item.scene.token] = pdms.results.result_rows(result, [item.scene.token])[0]
     return rows
 
 

@@ -9,8 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pdms.csv_io import (METRIC_COLUMNS, RESULT_COLUMNS, TrajectoryCSVError, format_results_csv, invalid_row,
-                         read_results_csv, read_trajectories, write_results_csv, write_trajectories)
+from pdms.csv_io import (METRIC_COLUMNS, RESULT_COLUMNS, TrajectoryCSVError, format_results_csv, read_results_csv,
+                         read_trajectories, write_results_csv, write_trajectories)
+from pdms.results import invalid_row
 
 LONG_HEADER = "token,step,x,y,heading\n"
 

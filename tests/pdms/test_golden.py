@@ -9,29 +9,14 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from golden_sets import golden_dir
 from pdms import load_scenarios, score, score_batch
 
-
-def _golden_dir() -> Path | None:
-    candidates = [os.environ.get("PDMS_GOLDEN_DIR", "")]
-    repo = Path(__file__).resolve().parents[2]
-    candidates += [repo / "shared" / "golden" / "pdms-v1.1", repo.parent / "shared" / "golden" / "pdms-v1.1"]
-    for c in candidates:
-        if c and (Path(c) / "scores.jsonl").exists():
-            return Path(c)
-    return None
-
-
-GOLDEN = _golden_dir()
-if GOLDEN is None and os.environ.get("CI"):
-    # CI always has ../shared beside the clone: a missing golden set there is a broken setup, not a skip.
-    raise RuntimeError("golden set shared/golden/pdms-v1.1 not found (set PDMS_GOLDEN_DIR)")
+GOLDEN = golden_dir("pdms-v1.1", "PDMS_GOLDEN_DIR", "scores.jsonl")
 pytestmark = pytest.mark.skipif(GOLDEN is None, reason="golden set (shared/golden/pdms-v1.1) not available")
 
 

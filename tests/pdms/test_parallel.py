@@ -1,17 +1,15 @@
-"""Worker-process scoring: order, failures as invalid rows, parallel == sequential, incremental result files."""
+"""Worker-process scoring: order, failures as invalid rows, parallel == sequential, batched chunks, benchmarks."""
 
 from __future__ import annotations
 
-import os
 import math
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from pdms.csv_io import METRIC_COLUMNS, read_results_csv
-from pdms.parallel import (IncrementalResults, ResumeError, ScoreItem, check_resume, fingerprint, iter_scores,
-                           mean_metrics, result_rows, score_items, write_fingerprint)
+from pdms.csv_io import METRIC_COLUMNS
+from pdms.parallel import ScoreItem, iter_scores, score_items
 
 
 def fake_score(scene, candidates, config=None):
@@ -74,75 +72,6 @@ def test_consumer_can_stop_early_without_hanging():
     assert [r.index for r in first] == [0, 1, 2]
 
 
-def test_result_fields_cover_the_navsim_columns():
-    from pdms.parallel import RESULT_FIELDS
-
-    assert sorted(RESULT_FIELDS.values()) == sorted(METRIC_COLUMNS)
-
-
-def test_result_rows_checks_lengths():
-    result = SimpleNamespace(**{k: np.zeros(2) for k in ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")})
-    with pytest.raises(ValueError, match="2 values of no_at_fault_collisions for 3 candidates"):
-        result_rows(result, ["a", "b", "c"])
-
-
-def test_incremental_results_order_flush_and_duplicates(tmp_path):
-    out = tmp_path / "res.csv"
-    flushed = []
-    existing = [{"token": "b", "valid": True, **{c: 1.0 for c in METRIC_COLUMNS}}]
-    writer = IncrementalResults(out, ["a", "b", "c"], existing, flush_interval_s=0.0,
-                                on_flush=lambda: flushed.append(1))
-    writer.add(_rows(score_items(_items(1), score_fn=fake_score)))  # token s000, not in order -> last
-    assert out.exists() and flushed == [1]
-    writer.add([{"token": "c", "valid": False, **{c: math.nan for c in METRIC_COLUMNS}}])
-    writer.add([{"token": "a", "valid": True, **{c: 0.5 for c in METRIC_COLUMNS}}])
-    assert [r["token"] for r in read_results_csv(out)] == ["a", "b", "c", "s000"]
-    with pytest.raises(ValueError, match="token b: scored twice"):
-        writer.add([{"token": "b", "valid": True}])
-    assert "b" in writer and "zz" not in writer
-
-
-def test_incremental_results_waits_for_interval(tmp_path):
-    out = tmp_path / "res.csv"
-    writer = IncrementalResults(out, ["a"], flush_interval_s=3600.0)
-    writer.add([{"token": "a", "valid": True, **{c: 0.5 for c in METRIC_COLUMNS}}])
-    assert not out.exists()
-    writer.flush()
-    assert [r["token"] for r in read_results_csv(out)] == ["a"]
-    assert not list(tmp_path.glob(".*tmp"))  # no temporary files left behind
-
-
-def test_mean_metrics_skips_nan():
-    rows = [{c: 1.0 for c in METRIC_COLUMNS}, {c: math.nan for c in METRIC_COLUMNS}, {c: 0.0 for c in METRIC_COLUMNS}]
-    assert mean_metrics(rows)["score"] == 0.5
-    assert math.isnan(mean_metrics(rows[1:2])["score"])
-
-
-def test_resume_decision(tmp_path):
-    traj = tmp_path / "t.csv"
-    traj.write_text("token,step,x,y,heading\n")
-    out = tmp_path / "res.csv"
-    stamp = fingerprint(["scenes"], ["a", "b"], str(traj), None, "pdms:load_scenarios")
-    assert check_resume(out, stamp, None) is False  # nothing to resume
-    out.write_text("x")
-    with pytest.raises(ResumeError, match="has no run record"):
-        check_resume(out, stamp, None)
-    assert check_resume(out, stamp, True) is True and check_resume(out, stamp, False) is False
-    write_fingerprint(out, stamp)
-    assert (tmp_path / "res.csv.run").exists()
-    assert check_resume(out, stamp, None) is True
-    assert fingerprint(["scenes"], ["a", "b"], str(traj), None, "pdms:load_scenarios") == stamp
-    traj.write_text("token,step,x,y,heading\nq,1,0,0,0\n")
-    changed = fingerprint(["scenes"], ["a", "b"], str(traj), None, "pdms:load_scenarios")
-    with pytest.raises(ResumeError, match="other inputs"):
-        check_resume(out, changed, None)
-    others = [fingerprint(["scenes"], ["b", "a"], str(traj), None, "pdms:load_scenarios"),
-              fingerprint(["other"], ["a", "b"], str(traj), None, "pdms:load_scenarios"),
-              fingerprint(["scenes"], ["a", "b"], str(traj), "PDMSConfig(progress_weight=10)", "pdms:load_scenarios"),
-              fingerprint(["scenes"], ["a", "b"], None, None, "pdms:load_scenarios")]
-    assert all(other != changed for other in others)
-
-
 def dying_score(scene, candidates, config=None):
     """A scorer whose process dies on one scene (as if killed for memory)."""
     if scene["token"] == "s002":
@@ -190,21 +119,28 @@ def test_batch_result_count_is_checked():
     assert all("batch scorer returned 0 results for 1 scenes" in r.error for r in results)
 
 
-def test_benchmark_script_runs_on_a_subset(tmp_path, capsys):
-    """Keeps benchmarks/bench_pdms.py from rotting (a smoke run on 4 scenes; no timing is checked)."""
+def _bench_and_golden():
+    """benchmarks/bench_pdms.py loaded as a module, and the golden set it runs on (skips without it)."""
     import importlib.util
-    import json
     from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_pdms.py"
-    golden = Path(__file__).resolve().parents[3] / "shared" / "golden" / "pdms-v1.1"
-    if not golden.exists():
-        golden = Path(os.environ.get("PDMS_GOLDEN_DIR", "shared/golden/pdms-v1.1"))
-    if not golden.exists():
+    from golden_sets import golden_dir
+
+    golden = golden_dir("pdms-v1.1", "PDMS_GOLDEN_DIR", "scenarios.jsonl.gz")
+    if golden is None:
         pytest.skip("golden set not available")
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_pdms.py"
     spec = importlib.util.spec_from_file_location("bench_pdms", script)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench, golden
+
+
+def test_benchmark_script_runs_on_a_subset(tmp_path, capsys):
+    """Keeps benchmarks/bench_pdms.py from rotting (a smoke run on 4 scenes; no timing is checked)."""
+    import json
+
+    bench, golden = _bench_and_golden()
     out = tmp_path / "bench.json"
     args = ["--golden", str(golden), "--scenes", "4", "--single", "2", "--repeat", "1", "--worker-copies", "1",
             "--json", str(out)]
@@ -217,19 +153,9 @@ def test_benchmark_script_runs_on_a_subset(tmp_path, capsys):
 
 def test_benchmark_end_to_end_mode_runs_on_a_subset(tmp_path, capsys):
     """benchmarks/bench_pdms.py --end-to-end (the whole pdms-score command) on 3 scenes; no timing is checked."""
-    import importlib.util
     import json
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_pdms.py"
-    golden = Path(__file__).resolve().parents[3] / "shared" / "golden" / "pdms-v1.1"
-    if not golden.exists():
-        golden = Path(os.environ.get("PDMS_GOLDEN_DIR", "shared/golden/pdms-v1.1"))
-    if not golden.exists():
-        pytest.skip("golden set not available")
-    spec = importlib.util.spec_from_file_location("bench_pdms", script)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench, golden = _bench_and_golden()
     out = tmp_path / "bench.json"
     assert bench.main(["--golden", str(golden), "--end-to-end", "--scenes", "3", "--repeat", "1", "--profile",
                        "--top", "3", "--json", str(out)]) == 0

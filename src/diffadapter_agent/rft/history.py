@@ -12,7 +12,9 @@ import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-SUBSCORES = ("score", "nc", "dac", "ep", "ttc", "comfort")
+from pdms.results import PDMS_SUBSCORES
+
+SUBSCORES = ("score", *PDMS_SUBSCORES)  # logged per step: the PDMS and what it aggregates
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 
 import pdms
-from pdms.aggregate import pdm_score
+from pdms.results import PDMS_SUBSCORES
 
 if TYPE_CHECKING:
     from pdms import PDMSConfig, Scene
@@ -89,8 +89,7 @@ class GroupScores:
 
     def means(self) -> dict[str, float]:
         """Mean of every array (what the step log records)."""
-        return {name: float(np.mean(getattr(self, name)))
-                for name in ("reward", "score", "nc", "dac", "ep", "ttc", "comfort")}
+        return {name: float(np.mean(getattr(self, name))) for name in ("reward", "score", *PDMS_SUBSCORES)}
 
 
 class SceneCache:
@@ -142,14 +141,13 @@ class PDMSReward:
             raise ValueError(f"trajectories of token(s) {bad[:5]} contain NaN or Inf")
         scenes = [self.scenes.get(token) for token in tokens]
         results = pdms.score_batch(list(zip(scenes, trajectories)), self._reward_cfg)
-        rows: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "score", "nc", "dac", "ep", "ttc", "comfort")}
+        rows: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "score", *PDMS_SUBSCORES)}
         for result in results:
             rows["reward"].append(result.score)
             if self._same_as_eval:
                 rows["score"].append(result.score)
             else:  # sub-scores (EP included) do not depend on the weights; only the aggregation does
-                rows["score"].append(pdm_score(result.nc, result.dac, result.ep, result.ttc, result.comfort,
-                                               result.ddc, self._eval_cfg))
-            for name in ("nc", "dac", "ep", "ttc", "comfort"):
+                rows["score"].append(result.score_with(self._eval_cfg))
+            for name in PDMS_SUBSCORES:
                 rows[name].append(getattr(result, name))
         return GroupScores(**{k: np.stack(v).astype(np.float64) for k, v in rows.items()})

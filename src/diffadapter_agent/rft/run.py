@@ -23,7 +23,6 @@ sees (resume).
 from __future__ import annotations
 
 import json
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -87,48 +86,6 @@ class AgentCheckpointer:
         self.agent.load_weights(path)
 
 
-class ScoringScenes:
-    """token -> ``pdms.Scene`` from a scoring-cache directory; keeps the raw cache files of recent logs.
-
-    A cache file holds a whole log; the training order is shuffled, so without the log LRU nearly every new
-    token would re-read and decompress its log's file. (Decoded scenes are kept by the reward's own LRU.)
-    """
-
-    def __init__(self, cache_dir: Path, log_of: Mapping[str, str], log_capacity: int = 64) -> None:
-        self.cache_dir = cache_dir
-        self.log_of = dict(log_of)
-        self.log_capacity = log_capacity
-        self._logs: OrderedDict[str, Mapping[str, Any]] = OrderedDict()  # log -> token -> cached scenario
-
-    def available(self) -> set[str]:
-        have: set[str] = set()
-        for log_name in sorted(set(self.log_of.values())):
-            have |= set(self._log(log_name))
-        return have & set(self.log_of)
-
-    def _log(self, log_name: str) -> Mapping[str, Any]:
-        from navsim_bridge.cache import store
-
-        if log_name in self._logs:
-            self._logs.move_to_end(log_name)
-        else:
-            self._logs[log_name] = store.cached_tokens(self.cache_dir, log_name)
-            while len(self._logs) > self.log_capacity:
-                self._logs.popitem(last=False)
-        return self._logs[log_name]
-
-    def __call__(self, token: str) -> Any:
-        from navsim_bridge.evaluate import scoring_scene_from_cache
-
-        log_name = self.log_of.get(token)
-        if log_name is None:
-            raise ValueError(f"token {token} is not part of this run's split")
-        cached = self._log(log_name)
-        if token not in cached:
-            raise ValueError(f"token {token} has no scoring cache in {self.cache_dir} (log {log_name})")
-        return scoring_scene_from_cache(cached, token, self.cache_dir)
-
-
 def _resolve_device(name: str, info: DistInfo = DistInfo()) -> str:
     """``auto``: cuda(:LOCAL_RANK) when available, else cpu; a bare ``cuda`` under torchrun: cuda:LOCAL_RANK."""
     if name == "cuda" and info.world_size > 1:
@@ -146,7 +103,8 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     Collective under torchrun (``dist``): the ranks share the missing features, rank 0 builds missing scoring
     caches, and every rank returns the same tokens.
     """
-    from navsim_bridge.evaluate import build_caches, missing_caches
+    from navsim_bridge.cache.reader import ScoringCache
+    from navsim_bridge.cache.runner import build_caches
     from navsim_bridge.scenes import load_split
 
     from ..features import FeatureCache, build_feature_cache
@@ -172,11 +130,11 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     for e in entries:
         per_log.setdefault(e.log_name, []).append(e.token)
     if main:  # one cache file per log: rank 0 builds them all (with `workers` processes), the others wait
-        missing = missing_caches(cache_dir, per_log)
+        missing = ScoringCache(cache_dir).missing(per_log)
         if missing:
             build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
     barrier(dist)
-    scenes = ScoringScenes(cache_dir, {e.token: e.log_name for e in entries})
+    scenes = ScoringCache(cache_dir, {e.token: e.log_name for e in entries})  # token -> pdms.Scene, LRU over logs
     have = scenes.available()
     kept = [e for e in entries if e.token in have]
     if len(kept) < len(entries) and main:

@@ -8,12 +8,18 @@ Modules, in the order a cache is built (see ``docs/bridge.md``):
 * ``centerline``: starting lane, Dijkstra, the centerline path;
 * ``pdm_closed``: forecast, 15 IDM proposals, selection with ``pdms``, extension to 5 s;
 * ``observation``: 2 Hz annotations -> 51 steps at 10 Hz;
-* ``build``: one scene -> one interchange dict; ``store``: gzip JSONL per log; ``runner``: a whole split.
+* ``build``: one scene -> one interchange dict; ``store``: gzip JSONL per log; ``runner``: a whole split
+  (``build_caches``: the missing tokens of a run).
+
+``reader.ScoringCache`` reads a cache folder for evaluation, training and RFT (an LRU over logs, missing-cache
+detection).
 """
 from .build import CacheBuildError, CacheConfig, build_scene_cache
+from .reader import MissingCacheError, ScoringCache, ScoringSceneError, check_scoring_scene
 from .store import cache_files, iter_cache, read_log, read_token, write_log
 
 __all__ = [
     "CacheBuildError", "CacheConfig", "build_scene_cache",
+    "MissingCacheError", "ScoringCache", "ScoringSceneError", "check_scoring_scene",
     "cache_files", "iter_cache", "read_log", "read_token", "write_log",
 ]

@@ -18,10 +18,11 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 from pdms.parallel import die_with_parent
 
+from ..paths import DataPaths
 from ..scenes import SceneFilter, Split, SplitError, UnknownTokenError, index_scenes, split_windows
 from ..logs import load_log
 from . import store
@@ -194,3 +195,20 @@ def build_split_cache(
         "workers": workers,
     })
     return summary
+
+
+def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequence[str], workers: int,
+                 progress: bool | None = None) -> dict[str, str]:
+    """Build the scoring caches of ``tokens`` (those a ``ScoringCache.missing`` found) before a run reads them.
+
+    Returns token -> reason for every scene whose cache could not be built (a run scores it as invalid).
+    """
+    if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
+        raise store.CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
+    summary = build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(), cache_dir,
+                                workers=workers, tokens=list(tokens), progress=progress is not False)
+    if summary.failures:
+        token, log_name, error = summary.failures[0]
+        print(f"scoring cache: {len(summary.failures)} scene(s) could not be cached (evaluation scores them as "
+              f"invalid, training leaves them out), e.g. {token} ({log_name}): {error}")
+    return {token: error for token, _, error in summary.failures}
