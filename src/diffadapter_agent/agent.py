@@ -1,6 +1,6 @@
 """`DiffAdapterAgent`: DiffAdapterVLA as a NAVSIM agent (and, without NAVSIM, as a standalone planner).
 
-Interface (NAVSIM's `AbstractAgent`, ../shared/reference/navsim.md §1): `name`, `initialize`,
+Interface (NAVSIM's `AbstractAgent`, `navsim/agents/abstract_agent.py`): `name`, `initialize`,
 `get_sensor_config` (CAM_F0 of the current frame; ego statuses always come with the input),
 `get_feature_builders` / `get_target_builders`, `forward` -> {"trajectory": [B, 8, 3]}, `compute_loss`,
 `get_optimizers`, `get_training_callbacks`, `compute_trajectory`. Plus what `pdms-eval` and `diffadapter-train`

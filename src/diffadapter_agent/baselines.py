@@ -11,7 +11,7 @@ All return NAVSIM `Trajectory`s from `compute_trajectory` and offer a batched `c
 
 Privileged agents have `requires_scene = True`. Under NAVSIM the scene is NAVSIM's `Scene`; under
 `pdms-eval` it is the bridge's scene window, and `pdms-eval` also attaches the scoring cache as
-`scene.scenario` (the interchange dict of shared/spec/scenario-format.md; only `PDMClosedAgent` reads it).
+`scene.scenario` (the interchange dict of docs/scenario-format.md; only `PDMClosedAgent` reads it).
 """
 from __future__ import annotations
 

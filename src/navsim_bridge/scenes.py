@@ -404,10 +404,3 @@ def load_split(
             return parse_split_file(candidate, str(name_or_path))
     looked = ", ".join(str(c) for c in candidates) or "nowhere (no data root, NAVSIM_DEVKIT_ROOT unset)"
     raise SplitError(f"unknown split {str(name_or_path)!r}: looked in {looked}")
-
-
-def list_splits(data_root: Path | None) -> list[str]:
-    """Names of the project's own split files below ``<data_root>/splits``."""
-    if data_root is None or not (Path(data_root) / "splits").is_dir():
-        return []
-    return sorted(p.stem for p in (Path(data_root) / "splits").glob("*.yaml"))
