@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from navsim_bridge.agent_registry import AgentLoadError, AgentSpec, resolve_agent_path
-from navsim_bridge.evaluate import EvalConfig, EvaluationError, camera_request, evaluate, format_summary_table
+from navsim_bridge.eval_workers import camera_request
+from navsim_bridge.evaluate import EvalConfig, EvaluationError, evaluate, format_summary_table
 from navsim_bridge.evaluate_cli import main as cli_main
 from pdms.csv_io import RESULT_COLUMNS
 
@@ -111,17 +112,18 @@ def test_ray_backend_without_ray_says_how_to_install(world, tmp_path, monkeypatc
 
 
 @pytest.mark.slow
-def test_ray_local_gives_the_same_table_as_one_process(world, tmp_path):
+def test_ray_local_gives_the_same_table_as_one_process(cv_run, tmp_path):
+    """Ray actors against the session's one-process run (`cv_run`: same split and agent, its scoring caches)."""
     pytest.importorskip("ray", reason="needs ray (pip install 'diffadapter-vla[ray]')")
-    common = ["--split", "navtest", "--agent", "cv", "--data-root", str(world), "--exp-root", str(tmp_path),
-              "--no-progress"]
-    assert cli_main([*common, "--out", str(tmp_path / "one")]) == 0
-    assert cli_main([*common, "--out", str(tmp_path / "ray"), "--ray", "local", "--workers", "2"]) == 0
-    ours, theirs = (pd.read_csv(tmp_path / d / "scores.csv", index_col=0) for d in ("ray", "one"))
+    cfg, one = cv_run
+    dirs = {"ray": tmp_path / "ray", "one": one.out_dir}
+    assert cli_main(["--split", "navtest", "--agent", "cv", "--data-root", cfg.data_root, "--exp-root", cfg.exp_root,
+                     "--no-progress", "--out", str(dirs["ray"]), "--ray", "local", "--workers", "2"]) == 0
+    ours, theirs = (pd.read_csv(dirs[d] / "scores.csv", index_col=0) for d in ("ray", "one"))
     by_token = lambda frame: frame.iloc[:-1].sort_values("token").reset_index(drop=True)  # noqa: E731
     assert len(ours) == 7 and ours.iloc[:-1]["valid"].all()
     pd.testing.assert_frame_equal(by_token(ours), by_token(theirs), check_exact=True)
     pd.testing.assert_series_equal(ours.iloc[-1], theirs.iloc[-1], check_exact=False, rtol=0, atol=1e-15)
-    trajs = [pd.read_csv(tmp_path / d / "trajectories.csv").sort_values(["token", "step"]).reset_index(drop=True)
+    trajs = [pd.read_csv(dirs[d] / "trajectories.csv").sort_values(["token", "step"]).reset_index(drop=True)
              for d in ("ray", "one")]
     pd.testing.assert_frame_equal(*trajs, check_exact=True)

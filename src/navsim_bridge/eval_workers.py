@@ -1,0 +1,312 @@
+"""`pdms-eval`'s workers and backends: one `Worker` (an agent plus the scoring of its trajectories) per process,
+running per-log tasks in this process, a pool of spawned processes, or Ray actors.
+
+A task is some tokens of one log (`LogTask`); its result (`TaskResult`) holds NAVSIM rows (`pdms.results`),
+the agent's trajectories and the failures (stage and reason of every token that became an invalid row). One bad
+scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks and keeps the result files.
+"""
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+import pdms
+from pdms.parallel import die_with_parent
+from pdms.results import invalid_row, result_rows
+
+from .agent_registry import AgentSpec
+from .cache.reader import ScoringCache, check_scoring_scene
+from .paths import DataPaths
+from .scenes import SceneLoader, Split
+
+CAMERA_ATTRS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
+
+
+class EvaluationError(ValueError):
+    """The evaluation cannot start or continue (bad split, out folder of another run, ...)."""
+
+
+@dataclass(frozen=True)
+class LogTask:
+    """The unit of parallel work: some tokens of one log."""
+
+    log_name: str
+    tokens: tuple[str, ...]
+
+
+@dataclass
+class TaskResult:
+    log_name: str
+    rows: list[dict]  # NAVSIM result rows
+    trajectories: dict[str, np.ndarray]  # token -> (8, 3)
+    failures: list[dict]  # {"token", "log_name", "stage", "error"}
+    seconds: float
+
+
+@dataclass
+class PrivilegedScene:
+    """What a privileged agent (`requires_scene=True`) gets under `pdms-eval`: the scene window's accessors plus
+    the scoring cache as its interchange dict (`scenario`)."""
+
+    window: Any
+    scenario: Mapping[str, Any]
+
+    def get_future_trajectory(self, num_poses: int | None = None) -> np.ndarray:
+        return self.window.get_future_trajectory(num_poses)
+
+    def __getattr__(self, name: str) -> Any:  # token, frames, log_name, ... of the window
+        return getattr(self.window, name)
+
+
+# ------------------------------------------------------------------------------------------------ one worker
+
+
+def camera_request(sensor_config: Any, num_history_frames: int = 4) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """(camera names, history frame indices) that a NAVSIM `SensorConfig` asks for.
+
+    The bridge loads the same frames for every camera, so the union of the frames of all requested cameras
+    is loaded for each of them.
+    """
+    names, frames = [], set()
+    for attr in CAMERA_ATTRS:
+        value = getattr(sensor_config, attr, False)
+        if value is True:
+            frames.update(range(num_history_frames))
+        elif value is False or value is None:
+            continue
+        else:
+            selected = [int(i) for i in value]
+            if not selected:
+                continue
+            frames.update(i for i in selected if 0 <= i < num_history_frames)
+        names.append(attr.upper())
+    return tuple(names), tuple(sorted(frames))
+
+
+class Worker:
+    """One agent instance plus what is needed to turn tokens into scored rows."""
+
+    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int):
+        self.agent = spec.build()
+        self.split = split
+        self.paths = paths
+        self.cache = ScoringCache(cache_dir, log_capacity=1, strict=True)  # a task holds tokens of one log
+        self.batch_size = batch_size
+        self.requires_scene = bool(getattr(self.agent, "requires_scene", False))
+        self.cameras, self.camera_frames = camera_request(self.agent.get_sensor_config(),
+                                                         split.scene_filter.num_history_frames)
+
+    def run(self, task: LogTask) -> TaskResult:
+        start = time.perf_counter()
+        result = TaskResult(task.log_name, [], {}, [], 0.0)
+        scene_filter = replace(self.split.scene_filter, log_names=(task.log_name,), tokens=task.tokens,
+                               max_scenes=None)
+        loader = SceneLoader(self.paths.log_dir(self.split.data_split), scene_filter,
+                             self.paths.sensor_dir(self.split.data_split))
+        self.cache.log(task.log_name)  # an unreadable cache file fails the task here, naming the file
+        for i in range(0, len(task.tokens), self.batch_size):
+            self._run_batch(loader, task.tokens[i:i + self.batch_size], task.log_name, result)
+        result.seconds = time.perf_counter() - start
+        return result
+
+    def _fail(self, result: TaskResult, token: str, log_name: str, stage: str, err: BaseException) -> None:
+        frame = traceback.extract_tb(err.__traceback__)[-1:] if err.__traceback__ else []
+        where = f" ({Path(frame[0].filename).name}:{frame[0].lineno})" if frame else ""
+        result.rows.append(invalid_row(token))
+        result.failures.append({"token": token, "log_name": log_name, "stage": stage,
+                                "error": f"{type(err).__name__}: {err}{where}"})
+
+    def _run_batch(self, loader: SceneLoader, tokens: Sequence[str], log_name: str, result: TaskResult) -> None:
+        ready: list[tuple[str, Any, Any, Any]] = []  # token, agent input, scene for the agent, scoring scene
+        for token in tokens:
+            stage = "load"
+            try:
+                window = loader.get_scene(token)
+                scenario = self.cache.scenario(token, log_name)
+                scoring_scene = check_scoring_scene(pdms.scene_from_dict(scenario))
+                stage = "agent_input"
+                agent_input = window.get_agent_input(loader.sensor_blobs_path, camera_names=self.cameras,
+                                                     camera_frames=self.camera_frames)
+            except Exception as err:  # one bad scene must not end the run
+                self._fail(result, token, log_name, stage, err)
+                continue
+            scene = PrivilegedScene(window, scenario) if self.requires_scene else None
+            ready.append((token, agent_input, scene, scoring_scene))
+        if not ready:
+            return
+        poses = self._predict(ready, result, log_name)
+        for (token, _, _, scoring_scene), traj in zip(ready, poses):
+            if traj is None:
+                continue
+            try:
+                scored = score_trajectory(scoring_scene, traj)
+            except Exception as err:
+                self._fail(result, token, log_name, "score", err)
+                continue
+            result.rows.extend(result_rows(scored, [token]))
+            result.trajectories[token] = traj
+
+    def _predict(self, ready: list, result: TaskResult, log_name: str) -> list[np.ndarray | None]:
+        """Trajectories of a batch; when the batched call fails, each scene is retried alone to find the culprit."""
+        try:
+            return list(_check_poses(self._call_agent([r[1] for r in ready], [r[2] for r in ready]), len(ready)))
+        except Exception as err:
+            if len(ready) == 1:
+                self._fail(result, ready[0][0], log_name, "agent", err)
+                return [None]
+        out: list[np.ndarray | None] = []
+        for token, agent_input, scene, _ in ready:
+            try:
+                out.append(_check_poses(self._call_agent([agent_input], [scene]), 1)[0])
+            except Exception as err:
+                self._fail(result, token, log_name, "agent", err)
+                out.append(None)
+        return out
+
+    def _call_agent(self, inputs: list, scenes: list) -> np.ndarray:
+        agent = self.agent
+        batched = getattr(agent, "compute_trajectories", None)
+        if batched is not None:
+            return batched(inputs, scenes) if self.requires_scene else batched(inputs)
+        trajs = [agent.compute_trajectory(a, s) if self.requires_scene else agent.compute_trajectory(a)
+                 for a, s in zip(inputs, scenes)]
+        return np.stack([np.asarray(getattr(t, "poses", t)) for t in trajs])
+
+
+def _check_poses(poses: Any, count: int) -> np.ndarray:
+    array = np.asarray(poses, dtype=np.float64)
+    if array.shape != (count, 8, 3):
+        raise ValueError(f"agent returned trajectories of shape {array.shape}, expected ({count}, 8, 3)")
+    if not np.isfinite(array).all():
+        raise ValueError("agent returned non-finite poses")
+    return array
+
+
+def score_trajectory(scoring_scene: Any, poses: np.ndarray, details: bool = False) -> Any:
+    """``pdms.score`` of one (8, 3) trajectory."""
+    return pdms.score(scoring_scene, poses[None], details=details)
+
+
+# Per-process worker for the process-pool backend.
+_PROCESS_WORKER: dict[str, Worker] = {}
+
+
+def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
+                  threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
+    """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
+    (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
+    import multiprocessing as mp
+
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    if gpus:  # before anything imports torch in this fresh (spawned) process
+        identity = getattr(mp.current_process(), "_identity", ()) or (1,)
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpus[(identity[0] - 1) % len(gpus)]
+    try:
+        _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size)
+    except Exception as err:  # noqa: BLE001 - reported by _run_in_process
+        message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+        _PROCESS_WORKER["error"] = EvaluationError(message or type(err).__name__)
+
+
+def _run_in_process(task: LogTask) -> TaskResult:
+    if "error" in _PROCESS_WORKER:
+        raise _PROCESS_WORKER["error"]
+    return _PROCESS_WORKER["worker"].run(task)
+
+
+class _RayWorker:  # wrapped with ray.remote lazily
+    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int):
+        self.worker = Worker(spec, split, paths, cache_dir, batch_size)
+
+    def run(self, task: LogTask) -> TaskResult:
+        return self.worker.run(task)
+
+
+# ------------------------------------------------------------------------------------------------ backends
+
+
+def iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
+                gpus: tuple[str, ...] = ()) -> Iterable[TaskResult]:
+    if workers == 1 or len(tasks) <= 1:
+        worker = Worker(*make_worker)
+        for task in tasks:
+            yield worker.run(task)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    # spawn, not fork: agents hold torch state and threads that must not be forked.
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
+                             initializer=_init_process, initargs=(*make_worker, threads, tuple(gpus), os.getpid())) as pool:
+        futures = [pool.submit(_run_in_process, task) for task in tasks]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+RAY_GCS_PORT = 6379  # Ray's default head-node (GCS) port: `ray start --head`
+RAY_CLIENT_PORT = 10001  # Ray Client's default port: ray://host
+
+
+def probe_ray_address(address: str, timeout_s: float) -> None:
+    """EvaluationError unless a TCP connection to the Ray head node of `address` opens within `timeout_s`.
+
+    `ray.init` retries an unreachable head for minutes; this check fails fast with the address in the message.
+    Forms: ``host:port`` / ``host`` (the GCS, port 6379) and ``ray://host[:port]`` (Ray Client, port 10001).
+    """
+    import socket
+
+    client = address.startswith("ray://")
+    rest = address[len("ray://"):] if client else address
+    host, sep, port_text = rest.rstrip("/").rpartition(":")
+    if not sep:
+        host, port_text = rest.rstrip("/"), ""
+    try:
+        port = int(port_text) if port_text else (RAY_CLIENT_PORT if client else RAY_GCS_PORT)
+    except ValueError:
+        raise EvaluationError(f"--ray {address!r}: the port {port_text!r} is not a number") from None
+    if not host:
+        raise EvaluationError(f"--ray {address!r}: no host name")
+    try:
+        with socket.create_connection((host.strip("[]"), port), timeout=timeout_s):
+            pass
+    except socket.timeout:
+        raise EvaluationError(f"cannot reach the Ray cluster at {address!r} ({host}:{port}): no answer within "
+                              f"{timeout_s:g} s (see --ray-timeout)") from None
+    except OSError as err:
+        raise EvaluationError(f"cannot reach the Ray cluster at {address!r} ({host}:{port}): "
+                              f"{err.strerror or err}") from None
+
+
+def iter_ray(tasks: Sequence[LogTask], make_worker: tuple, address: str, workers: int,
+              gpus_per_worker: float = 0.0, timeout_s: float = 60.0) -> Iterable[TaskResult]:
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError:
+        raise EvaluationError("--ray needs Ray: pip install 'ray>=2.9' (or pip install 'diffadapter-vla[ray]')") from None
+    if address not in ("local", "auto"):
+        probe_ray_address(address, timeout_s)
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    try:
+        n_actors = workers if workers > 1 else max(1, int(ray.cluster_resources().get("CPU", 1)))
+        actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_RayWorker)
+        actors = [actor_cls.remote(*make_worker) for _ in range(min(n_actors, len(tasks)))]
+        pool = ActorPool(actors)
+        yield from pool.map_unordered(lambda actor, task: actor.run.remote(task), list(tasks))
+    finally:
+        ray.shutdown()
