@@ -48,12 +48,12 @@ from typing import Callable
 import torch
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from diffadapter_agent.backbone.prompt import ConditionFeatures
-from diffadapter_agent.backbone.tiny import build_tiny_backbone
-from diffadapter_agent.backbone.wrapper import QwenVLBackbone
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.diffusion import NoiseSchedule, SamplerConfig, denoising_loss, sample
-from diffadapter_agent.model import ConditionCache, DiffAdapterVLA
+from diffadapter_agent.model.backbone.prompt import ConditionFeatures
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone
+from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.diffusion import NoiseSchedule, SamplerConfig, denoising_loss, sample
+from diffadapter_agent.model.vla import ConditionCache, DiffAdapterVLA
 
 MID_VOCAB = 2048  # token rows of the mid backbone (text-only condition; the vocabulary size does not matter)
 

@@ -148,7 +148,7 @@ check_sft_checkpoint() {
     "$VENV/bin/python" - "$WORK/sft" <<'PY'
 import sys
 from safetensors.torch import load_file
-from diffadapter_agent.checkpoint import resolve_checkpoint
+from diffadapter_agent.model.checkpoint import resolve_checkpoint
 ckpt = resolve_checkpoint(sys.argv[1])
 weights = load_file(str(ckpt / "model.safetensors"))
 moments = {k: v for k, v in load_file(str(ckpt / "optimizer.safetensors")).items() if "exp_avg" in k}

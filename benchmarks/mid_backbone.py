@@ -1,7 +1,7 @@
 """Write a "mid" Qwen3-VL backbone directory: the 8B model's text widths, few layers, random weights.
 
 For GPU checks of the training and evaluation CLIs (`benchmarks/gpu_check.sh`), which take a backbone directory
-(`--backbone DIR`, `load_backbone(DIR)`). Built like `diffadapter_agent.backbone.tiny` (a real
+(`--backbone DIR`, `load_backbone(DIR)`). Built like `diffadapter_agent.model.backbone.tiny` (a real
 `Qwen3VLForConditionalGeneration` from a config, saved with `save_pretrained` together with the tiny offline
 tokenizer and image processor), but with
 
@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from diffadapter_agent.backbone.tiny import _special_ids, build_tiny_processor
-from diffadapter_agent.config import resolve_dtype
+from diffadapter_agent.model.backbone.tiny import _special_ids, build_tiny_processor
+from diffadapter_agent.model.config import resolve_dtype
 
 HEAD_DIM = 128  # the 8B model's head width; M-RoPE sections [24, 20, 20] cover its 64 rotary pairs
 

@@ -194,7 +194,7 @@ def ensure_log_split(args, data_root: Path) -> None:
 
 def rollout_sampler(args):
     """The stochastic sampler RFT trains on, from the experiment's arguments."""
-    from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig
+    from diffadapter_agent.model.diffusion.samplers import StochasticSamplerConfig
 
     return StochasticSamplerConfig(method=args.chain_method, eta=args.eta, min_std=args.min_std)
 
@@ -221,7 +221,7 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, chains, sp
     from navsim_bridge.paths import resolve_paths
 
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.diffusion.samplers import sample, sample_chain
+    from diffadapter_agent.model.diffusion.samplers import sample, sample_chain
     from diffadapter_agent.rft.model_policy import ModelPolicy
     from diffadapter_agent.rft.policy import eps_fn
     from diffadapter_agent.rft.rewards import PDMSReward

@@ -145,7 +145,7 @@ def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface
 def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
     import torch
 
-    from .baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
+    from diffadapter_agent.agent.baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
 
     if (ckpt / "model.safetensors").exists():
         print(f"   reusing {ckpt}")

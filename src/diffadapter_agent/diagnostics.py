@@ -17,7 +17,7 @@ from typing import Sequence
 
 import torch
 
-from diffadapter_agent.modules.adapter import AdapterStats
+from diffadapter_agent.model.modules.adapter import AdapterStats
 
 
 @dataclass(frozen=True)

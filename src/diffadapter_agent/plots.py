@@ -68,7 +68,7 @@ def collect_layerwise_diagnostics(model: Any, cache: Any, x_T: Any, schedule: An
     """
     import torch
 
-    from diffadapter_agent.diffusion import NoiseSchedule, sample
+    from diffadapter_agent.model.diffusion import NoiseSchedule, sample
 
     records = []
 

@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     """The ``RunConfig`` an argument namespace describes (raises ValueError on bad values)."""
-    from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig
+    from diffadapter_agent.model.diffusion.samplers import StochasticSamplerConfig
     from diffadapter_agent.rft.grpo import GRPOConfig
     from diffadapter_agent.rft.losses import AnchorConfig, LogProbConfig
     from diffadapter_agent.rft.rewards import RewardConfig, parse_weights

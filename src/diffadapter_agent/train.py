@@ -31,12 +31,12 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .checkpoint import LATEST_FILE, load_training_state, resolve_checkpoint, write_latest
+from diffadapter_agent.model.checkpoint import LATEST_FILE, load_training_state, resolve_checkpoint, write_latest
 from .distributed import (DistInfo, average_gradients, broadcast_parameters, init_distributed, resolve_device,
                           shutdown)
 from .distributed import agree as _agree
 from .distributed import barrier as _barrier
-from .features import (INDEX_KEY, CacheEntry, FeatureCache, FeatureDataset, build_feature_cache,
+from diffadapter_agent.agent.feature_cache import (INDEX_KEY, CacheEntry, FeatureCache, FeatureDataset, build_feature_cache,
                        split_features_targets)
 from .optim import OptimConfig, build_optimizer, build_scheduler, lr_at
 
@@ -269,8 +269,8 @@ def train(cfg: TrainConfig) -> TrainResult:
     from navsim_bridge.paths import resolve_paths
     from navsim_bridge.scenes import load_split
 
-    from .agent import DiffAdapterAgent
-    from .diffusion import fit_pose_normalizer
+    from diffadapter_agent.agent import DiffAdapterAgent
+    from diffadapter_agent.model.diffusion import fit_pose_normalizer
 
     started = time.monotonic()
     info = init_distributed()
@@ -437,7 +437,7 @@ def write_normalization(split_name: str, path: str, data_root: Optional[str] = N
     from navsim_bridge.paths import resolve_paths
     from navsim_bridge.scenes import SceneLoader
 
-    from .diffusion import fit_pose_normalizer
+    from diffadapter_agent.model.diffusion import fit_pose_normalizer
 
     loader = SceneLoader.for_split_name(split_name, resolve_paths(data_root), max_scenes)
     poses = np.stack([loader.get_scene(t).get_future_trajectory(8) for t in loader.tokens])

@@ -107,7 +107,7 @@ def _model_args(pairs: Sequence[str]) -> dict:
         except json.JSONDecodeError:
             out[key] = value
     if out:  # unknown fields fail here, before any data is read
-        from .config import DiffAdapterConfig
+        from diffadapter_agent.model.config import DiffAdapterConfig
 
         try:
             DiffAdapterConfig.check_fields(out)
@@ -131,8 +131,8 @@ def agent_kwargs(args: argparse.Namespace) -> dict:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    from .checkpoint import CheckpointError
-    from .features import FeatureCacheError
+    from diffadapter_agent.model.checkpoint import CheckpointError
+    from diffadapter_agent.agent.feature_cache import FeatureCacheError
     from .train import TrainConfig, train, write_normalization
 
     try:

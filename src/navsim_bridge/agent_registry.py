@@ -24,10 +24,10 @@ from typing import Any, Mapping
 ENTRY_POINT_GROUP = "navsim_bridge.agents"
 
 BUILTIN_AGENTS: dict[str, str] = {
-    "constant_velocity": "diffadapter_agent.baselines:ConstantVelocityAgent",
-    "ego_status_mlp": "diffadapter_agent.baselines:EgoStatusMLPAgent",
-    "log_replay": "diffadapter_agent.baselines:LogReplayAgent",
-    "pdm_closed": "diffadapter_agent.baselines:PDMClosedAgent",
+    "constant_velocity": "diffadapter_agent.agent.baselines:ConstantVelocityAgent",
+    "ego_status_mlp": "diffadapter_agent.agent.baselines:EgoStatusMLPAgent",
+    "log_replay": "diffadapter_agent.agent.baselines:LogReplayAgent",
+    "pdm_closed": "diffadapter_agent.agent.baselines:PDMClosedAgent",
     "diffadapter": "diffadapter_agent.agent:DiffAdapterAgent",
 }
 ALIASES: dict[str, str] = {

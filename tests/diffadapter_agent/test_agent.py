@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.agent import DiffAdapterAgent, decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
-from diffadapter_agent.checkpoint import CheckpointError
-from diffadapter_agent.diffusion import fit_pose_normalizer
-from diffadapter_agent.navsim_compat import Trajectory
+from diffadapter_agent.agent.diffadapter import DiffAdapterAgent, decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
+from diffadapter_agent.model.checkpoint import CheckpointError
+from diffadapter_agent.model.diffusion import fit_pose_normalizer
+from diffadapter_agent.agent.navsim_compat import Trajectory
 
 
 def _input(speed=5.0, seed=0, command=(0, 1, 0, 0), size=(180, 320)):
@@ -157,7 +157,7 @@ def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(ag
 
 def test_bf16_backbone_runs_float32_heads_close_to_the_float32_agent(agent, tmp_path):
     """Issue 11: over a bf16 backbone the heads stay float32; a float32-trained checkpoint samples nearly the same."""
-    from diffadapter_agent.agent import backbone_fingerprint
+    from diffadapter_agent.agent.diffadapter import backbone_fingerprint
 
     live = DiffAdapterAgent(seed=3)  # the fixture's setup, with every branch live (off the zero-initialised gates)
     live.set_normalizer(agent.normalizer)

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from diffadapter_agent.attention import additive_mask, condition_mask, joint_mask, trajectory_mask
+from diffadapter_agent.model.attention import additive_mask, condition_mask, joint_mask, trajectory_mask
 
 T, F = True, False
 

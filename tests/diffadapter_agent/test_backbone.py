@@ -7,8 +7,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb
 
-from diffadapter_agent.backbone import QwenVLBackbone, build_features, load_backbone
-from diffadapter_agent.backbone.tiny import build_tiny_backbone, main, random_planning_samples
+from diffadapter_agent.model.backbone import QwenVLBackbone, build_features, load_backbone
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, main, random_planning_samples
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.backbone import QwenVLBackbone, build_features, prompt_text, sample_from_agent_input
-from diffadapter_agent.backbone.prompt import PlanningSample, command_text, history_arrays
-from diffadapter_agent.backbone.tiny import build_tiny_backbone, random_planning_samples
-from diffadapter_agent.model import next_free_position
+from diffadapter_agent.model.backbone import QwenVLBackbone, build_features, prompt_text, sample_from_agent_input
+from diffadapter_agent.model.backbone.prompt import PlanningSample, command_text, history_arrays
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, random_planning_samples
+from diffadapter_agent.model.vla import next_free_position
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from diffadapter_agent.baselines import EgoStatusMLPAgent  # noqa: E402
+from diffadapter_agent.agent.baselines import EgoStatusMLPAgent  # noqa: E402
 from diffadapter_agent.demo import main as demo_main  # noqa: E402
 from diffadapter_agent.distributed import check_device  # noqa: E402
 from diffadapter_agent.rft_cli import main as rft_main  # noqa: E402
@@ -146,7 +146,7 @@ def test_train_missing_init_checkpoint(capsys, data_root, tmp_path):
 @pytest.mark.parametrize("text, expected", [("{", "is corrupt"), ("[1, 2]", "must hold a JSON object")],
                          ids=["not-json", "not-an-object"])
 def test_train_corrupt_feature_cache_info(capsys, data_root, tmp_path, text, expected):
-    from diffadapter_agent.features import INFO_FILE
+    from diffadapter_agent.agent.feature_cache import INFO_FILE
 
     cache = tmp_path / "features"
     cache.mkdir()
@@ -259,7 +259,7 @@ def test_checkpoint_of_another_width(mlp_checkpoint):
 
 
 def test_model_config_replace_names_unknown_fields():
-    from diffadapter_agent.config import DiffAdapterConfig
+    from diffadapter_agent.model.config import DiffAdapterConfig
 
     with pytest.raises(ValueError, match=r"unknown DiffAdapterConfig field\(s\): \['nosuch'\]"):
         DiffAdapterConfig.tiny().replace(nosuch=1)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.baselines import (
+from diffadapter_agent.agent.baselines import (
     ConstantVelocityAgent,
     EgoStatusFeatureBuilder,
     EgoStatusMLPAgent,
@@ -15,7 +15,7 @@ from diffadapter_agent.baselines import (
     fit_ego_status_mlp,
     pdm_reference_to_ego,
 )
-from diffadapter_agent.checkpoint import CheckpointError
+from diffadapter_agent.model.checkpoint import CheckpointError
 
 
 def _input(vx=5.0, vy=0.0, ax=0.0, ay=0.0, command=(0, 1, 0, 0)):

@@ -4,7 +4,7 @@ import json
 import pytest
 import torch
 
-from diffadapter_agent.checkpoint import (
+from diffadapter_agent.model.checkpoint import (
     CheckpointError,
     load_checkpoint,
     load_trainable_weights,

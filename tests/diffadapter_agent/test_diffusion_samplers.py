@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy import stats
 
-from diffadapter_agent.diffusion import (
+from diffadapter_agent.model.diffusion import (
     NoiseSchedule,
     SamplerConfig,
     StochasticSamplerConfig,

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from diffadapter_agent.diffusion import NoiseSchedule, NoiseScheduleConfig, denoising_loss, sampling_timesteps
+from diffadapter_agent.model.diffusion import NoiseSchedule, NoiseScheduleConfig, denoising_loss, sampling_timesteps
 
 
 @pytest.fixture(scope="module")

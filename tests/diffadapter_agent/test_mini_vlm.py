@@ -16,7 +16,7 @@ SHIPPED_SHA = SHIPPED_DIR.parent / "mini_vlm.sha256"
 
 
 def test_shipped_model_matches_its_checksum_and_loads_like_cosmos():
-    from diffadapter_agent.backbone import load_backbone
+    from diffadapter_agent.model.backbone import load_backbone
 
     directory = shipped_model_dir()
     assert directory_checksum(directory) == SHIPPED_SHA.read_text().split()[0]

@@ -9,10 +9,10 @@ import dataclasses
 import pytest
 import torch
 
-from diffadapter_agent.backbone import QwenVLBackbone, build_features
-from diffadapter_agent.backbone.tiny import build_tiny_backbone, random_planning_samples
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.model import DiffAdapterVLA
+from diffadapter_agent.model.backbone import QwenVLBackbone, build_features
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, random_planning_samples
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.vla import DiffAdapterVLA
 
 N = 3  # samples per scene
 

@@ -2,10 +2,10 @@
 import pytest
 import torch
 
-from diffadapter_agent.backbone import QwenVLBackbone, build_features, load_backbone
-from diffadapter_agent.backbone.tiny import build_tiny_qwen25_backbone, random_planning_samples
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.model import DiffAdapterVLA
+from diffadapter_agent.model.backbone import QwenVLBackbone, build_features, load_backbone
+from diffadapter_agent.model.backbone.tiny import build_tiny_qwen25_backbone, random_planning_samples
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.vla import DiffAdapterVLA
 
 N = 2
 

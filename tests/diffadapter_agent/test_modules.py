@@ -4,9 +4,9 @@ import math
 import pytest
 import torch
 
-from diffadapter_agent.attention import additive_mask
-from diffadapter_agent.modules.history import STATUS_DIM
-from diffadapter_agent.modules import (DiffAdapter, HistoryEncoder, TrajectoryEmbedding, TrajectoryReadout,
+from diffadapter_agent.model.attention import additive_mask
+from diffadapter_agent.model.modules.history import STATUS_DIM
+from diffadapter_agent.model.modules import (DiffAdapter, HistoryEncoder, TrajectoryEmbedding, TrajectoryReadout,
                                        history_descriptor, timestep_embedding)
 
 

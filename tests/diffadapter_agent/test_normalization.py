@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.diffusion import NORMALIZER_FILENAME, PoseNormalizer, fit_pose_normalizer
+from diffadapter_agent.model.diffusion import NORMALIZER_FILENAME, PoseNormalizer, fit_pose_normalizer
 
 
 def training_poses(n=500, seed=0) -> np.ndarray:

@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from diffadapter_agent.backbone.tiny import build_tiny_backbone
-from diffadapter_agent.backbone.wrapper import QwenVLBackbone
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.model import DiffAdapterVLA
-from diffadapter_agent.params import (
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone
+from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.vla import DiffAdapterVLA
+from diffadapter_agent.model.params import (
     PAPER_TRAINABLE_SHARE,
     comparison_markdown,
     cosmos_reason2_8b_config,

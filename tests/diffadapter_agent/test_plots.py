@@ -44,11 +44,11 @@ def test_curves_png_with_secondary_axis(tmp_path):
 def test_collect_diagnostics_from_the_tiny_model(tmp_path):
     import torch
 
-    from diffadapter_agent.backbone import QwenVLBackbone, build_features
-    from diffadapter_agent.backbone.tiny import build_tiny_backbone, random_planning_samples
-    from diffadapter_agent.config import DiffAdapterConfig
-    from diffadapter_agent.diffusion import NoiseSchedule, SamplerConfig, sample
-    from diffadapter_agent.model import DiffAdapterVLA
+    from diffadapter_agent.model.backbone import QwenVLBackbone, build_features
+    from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, random_planning_samples
+    from diffadapter_agent.model.config import DiffAdapterConfig
+    from diffadapter_agent.model.diffusion import NoiseSchedule, SamplerConfig, sample
+    from diffadapter_agent.model.vla import DiffAdapterVLA
     from diffadapter_agent.plots import collect_layerwise_diagnostics
 
     vlm, processor = build_tiny_backbone()

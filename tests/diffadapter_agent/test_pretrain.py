@@ -106,7 +106,7 @@ def test_records_match_facts_and_resumed_training_matches_uninterrupted(tiny_wor
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
     # the saved directory loads through the backbone path that loads Cosmos-Reason2-8B, strictly
-    from diffadapter_agent.backbone import load_backbone
+    from diffadapter_agent.model.backbone import load_backbone
     from transformers import Qwen3VLForConditionalGeneration
 
     backbone = load_backbone(str(full), dtype="float32", local_files_only=True)

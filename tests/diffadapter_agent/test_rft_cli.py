@@ -16,7 +16,7 @@ def world(tmp_path_factory):
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.diffusion import fit_pose_normalizer
+    from diffadapter_agent.model.diffusion import fit_pose_normalizer
 
     root = tmp_path_factory.mktemp("rft-world")
     write_world(root / "world", WorldConfig(n_scenes=4, seed=0, frames_per_log=15, frames=FrameOptions(160, 90)))

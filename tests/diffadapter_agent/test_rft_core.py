@@ -15,8 +15,8 @@ import torch
 from scipy.stats import norm
 from torch import nn
 
-from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig, chain_log_prob, sample_chain
-from diffadapter_agent.diffusion.schedule import NoiseSchedule
+from diffadapter_agent.model.diffusion.samplers import StochasticSamplerConfig, chain_log_prob, sample_chain
+from diffadapter_agent.model.diffusion.schedule import NoiseSchedule
 from diffadapter_agent.rft.grpo import (GRPOConfig, group_advantages, pg_denominator_groups,
                                         policy_gradient_loss, step_weights)
 from diffadapter_agent.rft.losses import (AnchorConfig, LogProbConfig, eps_mse_regularizer, k3_kl_regularizer,

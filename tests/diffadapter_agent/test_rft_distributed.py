@@ -39,7 +39,7 @@ if str(HERE) not in sys.path:  # the worker runs as a script; pytest's rootdir i
 
 from test_rft_trainer import FEATURES, TOKENS, ToyPolicy, ToyReward  # noqa: E402
 
-from diffadapter_agent.diffusion.schedule import NoiseSchedule  # noqa: E402
+from diffadapter_agent.model.diffusion.schedule import NoiseSchedule  # noqa: E402
 from diffadapter_agent.distributed import DistInfo, init_distributed, shutdown  # noqa: E402
 from diffadapter_agent.rft.grpo import GRPOConfig  # noqa: E402
 from diffadapter_agent.rft.history import RunLog  # noqa: E402
@@ -209,7 +209,7 @@ def test_diffadapter_rft_under_two_ranks_on_the_tiny_world(tmp_path):
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.diffusion import fit_pose_normalizer
+    from diffadapter_agent.model.diffusion import fit_pose_normalizer
 
     write_world(tmp_path / "world", WorldConfig(n_scenes=4, seed=0, frames_per_log=15, frames=FrameOptions(160, 90)))
     torch.manual_seed(0)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from diffadapter_agent.backbone import QwenVLBackbone, build_features
-from diffadapter_agent.backbone.tiny import build_tiny_backbone, random_planning_samples
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.model import DiffAdapterVLA
+from diffadapter_agent.model.backbone import QwenVLBackbone, build_features
+from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, random_planning_samples
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.vla import DiffAdapterVLA
 from diffadapter_agent.rft.model_policy import ModelPolicy
 from diffadapter_agent.rft.policy import FrozenReference
 

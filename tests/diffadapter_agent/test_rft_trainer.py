@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
-from diffadapter_agent.diffusion.schedule import NoiseSchedule
+from diffadapter_agent.model.diffusion.schedule import NoiseSchedule
 from diffadapter_agent.rft.grpo import GRPOConfig
 from diffadapter_agent.rft.history import RunLog
 from diffadapter_agent.rft.policy import FrozenReference

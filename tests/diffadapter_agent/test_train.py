@@ -5,9 +5,9 @@ import shutil
 import pytest
 import torch
 
-from diffadapter_agent.checkpoint import load_checkpoint, write_latest
+from diffadapter_agent.model.checkpoint import load_checkpoint, write_latest
 from diffadapter_agent.train import TrainConfig, hold_out_logs, schedule_length, train, DistInfo
-from diffadapter_agent.features import CacheEntry
+from diffadapter_agent.agent.feature_cache import CacheEntry
 from diffadapter_agent.train_cli import main as train_main
 
 
@@ -106,7 +106,7 @@ def _agent_inputs(n):
 def _moved_share(trainable_dtype, steps=3):
     """Share of trainable entries that change in `steps` SFT optimizer steps at lr 1e-5 over a bf16 backbone."""
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.diffusion import fit_pose_normalizer
+    from diffadapter_agent.model.diffusion import fit_pose_normalizer
     from diffadapter_agent.optim import OptimConfig, build_optimizer
 
     torch.manual_seed(0)

@@ -80,7 +80,7 @@ def cache_copy(caches, tmp_path) -> Path:
 def mlp_checkpoint(tmp_path_factory) -> Path:
     """An (untrained) ego-status MLP checkpoint: the format is what matters here."""
     torch = pytest.importorskip("torch")
-    from diffadapter_agent.baselines import EgoStatusMLPAgent
+    from diffadapter_agent.agent.baselines import EgoStatusMLPAgent
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("mlp") / "ckpt"

@@ -89,7 +89,7 @@ def test_two_worker_processes_give_the_same_rows(world, cv_run, tmp_path):
 
 
 def test_agent_names_and_errors(world, tmp_path, capsys):
-    assert resolve_agent_path("cv") == "diffadapter_agent.baselines:ConstantVelocityAgent"
+    assert resolve_agent_path("cv") == "diffadapter_agent.agent.baselines:ConstantVelocityAgent"
     assert resolve_agent_path("pkg.mod.Cls") == "pkg.mod:Cls"
     with pytest.raises(AgentLoadError, match="Did you mean constant_velocity"):
         resolve_agent_path("constant_velocty")

@@ -65,7 +65,7 @@ def directory_checksum(directory: Path) -> str:
 def evaluate_model(model_dir: Path, records: Sequence[dict], train_records: Sequence[dict], out: Path) -> dict:
     from transformers import Qwen3VLForConditionalGeneration
 
-    from ..backbone.processor import load_processor
+    from diffadapter_agent.model.backbone.processor import load_processor
     from .trainer import answer_accuracy
 
     model = Qwen3VLForConditionalGeneration.from_pretrained(str(model_dir), dtype="float32")

@@ -19,8 +19,8 @@ from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-from diffadapter_agent.backbone.processor import ImageOnlyQwen3VLProcessor
-from diffadapter_agent.backbone.tiny import _CORPUS, CHAT_TEMPLATE, SPECIAL_TOKENS, _special_ids
+from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
+from diffadapter_agent.model.backbone.tiny import _CORPUS, CHAT_TEMPLATE, SPECIAL_TOKENS, _special_ids
 
 from .qa import corpus
 

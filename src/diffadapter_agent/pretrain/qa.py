@@ -14,7 +14,7 @@ import itertools
 import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from diffadapter_agent.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
+from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
 
 # (question type, question text), asked in this order
 QUESTIONS: Tuple[Tuple[str, str], ...] = (

@@ -39,7 +39,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ..diffusion.samplers import gaussian_log_density
+from diffadapter_agent.model.diffusion.samplers import gaussian_log_density
 
 RegularizerForm = Literal["eps_mse", "k3"]
 Reduction = Literal["mean", "sum"]

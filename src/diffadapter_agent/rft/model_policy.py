@@ -20,8 +20,8 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from ..backbone.prompt import ConditionFeatures
-from ..model import ConditionCache, DiffAdapterVLA
+from diffadapter_agent.model.backbone.prompt import ConditionFeatures
+from diffadapter_agent.model.vla import ConditionCache, DiffAdapterVLA
 
 
 class ModelPolicy:

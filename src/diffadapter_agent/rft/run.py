@@ -149,7 +149,7 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     from navsim_bridge.evaluate import build_caches, missing_caches
     from navsim_bridge.scenes import load_split
 
-    from ..features import FeatureCache, build_feature_cache
+    from diffadapter_agent.agent.feature_cache import FeatureCache, build_feature_cache
 
     split = load_split(split_name, paths.data_root, paths.devkit_root)
     base = paths.exp_root if paths.exp_root is not None else out
@@ -205,7 +205,7 @@ def run_rft(cfg: RunConfig) -> RunResult:
 def _run(cfg: RunConfig, info: DistInfo) -> RunResult:
     from navsim_bridge.paths import resolve_paths
 
-    from ..agent import DiffAdapterAgent
+    from diffadapter_agent.agent import DiffAdapterAgent
 
     out = Path(cfg.out)
     if info.is_main:

@@ -43,9 +43,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..checkpoint import CheckpointError, load_training_state, resolve_checkpoint, write_latest
-from ..diffusion.samplers import Chain, chain_log_prob, sample, sample_chain
-from ..diffusion.schedule import NoiseSchedule
+from diffadapter_agent.model.checkpoint import CheckpointError, load_training_state, resolve_checkpoint, write_latest
+from diffadapter_agent.model.diffusion.samplers import Chain, chain_log_prob, sample, sample_chain
+from diffadapter_agent.model.diffusion.schedule import NoiseSchedule
 from ..distributed import (DistInfo, all_reduce_sum, barrier, broadcast_parameters, gather_objects, gather_rows,
                            sum_gradients)
 from ..optim import OptimConfig, lr_at

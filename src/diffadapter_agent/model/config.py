@@ -21,7 +21,7 @@ switch                      meaning
                             every adapter cross-attends to the final layer's condition states)
 ==========================  ======================================================================================
 
-The number of denoising steps belongs to the sampler (`diffadapter_agent.diffusion`), not to this config.
+The number of denoising steps belongs to the sampler (`diffadapter_agent.model.diffusion`), not to this config.
 """
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLF
                           Qwen3VLForConditionalGeneration)
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-from diffadapter_agent.backbone.processor import ImageOnlyQwen3VLProcessor
+from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
 
 SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>")
@@ -173,7 +173,7 @@ def random_planning_samples(num: int, seed: int = 0, sizes: Sequence[Tuple[int, 
     """
     import numpy as np
 
-    from diffadapter_agent.backbone.prompt import EgoStatusSample, PlanningSample
+    from diffadapter_agent.model.backbone.prompt import EgoStatusSample, PlanningSample
 
     rng = np.random.default_rng(seed)
     samples = []

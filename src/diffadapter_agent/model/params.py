@@ -3,8 +3,8 @@
 The 8B Cosmos-Reason2 / Qwen3-VL-8B backbone is built on the ``meta`` device from its published config values
 (`docs/benchmarks-model.md` and `backbone.md` list them), so the count needs no weights and no download::
 
-    python -m diffadapter_agent.params                 # the paper's K sweep on the 8B config
-    python -m diffadapter_agent.params --k 12 --vocab alpamayo
+    python -m diffadapter_agent.model.params                 # the paper's K sweep on the 8B config
+    python -m diffadapter_agent.model.params --k 12 --vocab alpamayo
 
 Share convention: ``trainable / (frozen backbone + trainable)``, in percent. The paper reports 3.05 % at K = 12
 ("comprising 3.05 % of the model parameters") and a K sweep in its appendix table (`PAPER_TRAINABLE_SHARE`).
@@ -22,9 +22,9 @@ import torch
 from torch import nn
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from diffadapter_agent.backbone.wrapper import QwenVLBackbone
-from diffadapter_agent.config import DiffAdapterConfig
-from diffadapter_agent.model import DiffAdapterVLA
+from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.model.vla import DiffAdapterVLA
 
 QWEN3VL_VOCAB = 151_936  # Qwen3-VL-8B-Instruct / Cosmos-Reason2-8B embedding rows (padded)
 ALPAMAYO15_VOCAB = 155_697  # Alpamayo 1.5's extended vocabulary (151,669 + 4,000 + 28)
@@ -172,10 +172,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Print trainable-parameter counts on the 8B config (meta device, no weights, no download).
 
     Examples:
-        python -m diffadapter_agent.params
-        python -m diffadapter_agent.params --k 12 --vocab alpamayo
+        python -m diffadapter_agent.model.params
+        python -m diffadapter_agent.model.params --k 12 --vocab alpamayo
     """
-    parser = argparse.ArgumentParser(prog="python -m diffadapter_agent.params", description=main.__doc__,
+    parser = argparse.ArgumentParser(prog="python -m diffadapter_agent.model.params", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--k", type=int, nargs="+", default=list(PAPER_TRAINABLE_SHARE),
                         help="late-layer counts K (default: the paper's sweep)")

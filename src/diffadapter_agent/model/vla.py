@@ -38,16 +38,16 @@ from typing import Dict, Iterator, List, Optional, Tuple, Union
 import torch
 from torch import nn
 
-from diffadapter_agent.attention import additive_mask, joint_mask
-from diffadapter_agent.backbone.late_layers import cached_layer_forward, trajectory_rope
-from diffadapter_agent.backbone.prompt import ConditionFeatures
-from diffadapter_agent.backbone.wrapper import QwenVLBackbone, attention_implementation
-from diffadapter_agent.config import DiffAdapterConfig
+from diffadapter_agent.model.attention import additive_mask, joint_mask
+from diffadapter_agent.model.backbone.late_layers import cached_layer_forward, trajectory_rope
+from diffadapter_agent.model.backbone.prompt import ConditionFeatures
+from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone, attention_implementation
+from diffadapter_agent.model.config import DiffAdapterConfig
 from diffadapter_agent.diagnostics import AdapterDiagnostics, summarize
-from diffadapter_agent.modules.adapter import AdapterStats, DiffAdapter, Memory
-from diffadapter_agent.modules.embedding import TrajectoryEmbedding, timestep_embedding
-from diffadapter_agent.modules.history import HistoryEncoder
-from diffadapter_agent.modules.readout import TrajectoryReadout
+from diffadapter_agent.model.modules.adapter import AdapterStats, DiffAdapter, Memory
+from diffadapter_agent.model.modules.embedding import TrajectoryEmbedding, timestep_embedding
+from diffadapter_agent.model.modules.history import HistoryEncoder
+from diffadapter_agent.model.modules.readout import TrajectoryReadout
 
 Timesteps = Union[int, torch.Tensor]
 

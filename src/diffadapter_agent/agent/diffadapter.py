@@ -40,13 +40,13 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .checkpoint import (Checkpoint, CheckpointError, check_state_dict, load_checkpoint, save_checkpoint)
-from .config import DiffAdapterConfig
-from .distributed import check_device
-from .diffusion import NoiseSchedule, NoiseScheduleConfig, PoseNormalizer, SamplerConfig, denoising_loss, sample
-from .navsim_compat import (NUM_POSES, AbstractAgent, AbstractFeatureBuilder, AbstractTargetBuilder, SensorConfig,
+from diffadapter_agent.model.checkpoint import (Checkpoint, CheckpointError, check_state_dict, load_checkpoint, save_checkpoint)
+from diffadapter_agent.model.config import DiffAdapterConfig
+from diffadapter_agent.distributed import check_device
+from diffadapter_agent.model.diffusion import NoiseSchedule, NoiseScheduleConfig, PoseNormalizer, SamplerConfig, denoising_loss, sample
+from diffadapter_agent.agent.navsim_compat import (NUM_POSES, AbstractAgent, AbstractFeatureBuilder, AbstractTargetBuilder, SensorConfig,
                             Trajectory, current_frame_sensor_config, init_abstract_agent, make_trajectory)
-from .optim import OptimConfig, build_optimizer, build_scheduler
+from diffadapter_agent.optim import OptimConfig, build_optimizer, build_scheduler
 
 CHECKPOINT_KIND = "diffadapter"
 TINY = "tiny"
@@ -178,7 +178,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def get_training_callbacks(self) -> list:
         try:
-            from .lightning_export import ExportCheckpointCallback
+            from diffadapter_agent.lightning_export import ExportCheckpointCallback
         except ImportError:  # no pytorch_lightning: nothing to register
             return []
         return [ExportCheckpointCallback(self)]
@@ -260,7 +260,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def _assemble_condition(self, frozen: Sequence[Mapping[str, Any]], features: Mapping[str, torch.Tensor]) -> Any:
         """A `ConditionCache` from per-scene frozen parts (left-padded to the longest) plus a fresh g_t."""
-        from .model import ConditionCache
+        from diffadapter_agent.model.vla import ConditionCache
 
         device = self._model_device()
         length = max(int(f["split_hidden"].shape[0]) for f in frozen)
@@ -308,7 +308,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def build_features(self, agent_input: Any) -> Dict[str, torch.Tensor]:
         """One scene's feature tensors (CPU, unbatched); see the module docstring."""
-        from .backbone import build_features, sample_from_agent_input
+        from diffadapter_agent.model.backbone import build_features, sample_from_agent_input
 
         sample_ = sample_from_agent_input(agent_input)
         cond = build_features([sample_], self._processor, self.model.backbone,
@@ -348,7 +348,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def condition_features(self, batch: Mapping[str, torch.Tensor]) -> Any:
         """Collated (or NAVSIM-default-collated) features -> the model's `ConditionFeatures`, trimmed."""
-        from .backbone import ConditionFeatures
+        from diffadapter_agent.model.backbone import ConditionFeatures
 
         mask = batch["attention_mask"]
         if mask.dim() != 2:
@@ -556,7 +556,7 @@ def backbone_fingerprint(backbone: Any, *, legacy: bool = False) -> str:
 
 def _prompt_probe() -> str:
     """Hash of the prompt text of a fixed sample: changes whenever the prompt template changes."""
-    from .backbone import EgoStatusSample, PlanningSample, prompt_text
+    from diffadapter_agent.model.backbone import EgoStatusSample, PlanningSample, prompt_text
 
     status = EgoStatusSample(np.array([-1.0, 0.5, 0.1]), np.array([5.0, 0.0]), np.array([0.1, 0.0]))
     probe = PlanningSample(np.zeros((8, 8, 3), np.uint8), np.array([0, 1, 0, 0]), (status,) * 4)
@@ -620,12 +620,12 @@ def _merge_setup(given: Mapping[str, Any], stored: Mapping[str, Any], source: st
 
 
 def _build_model(setup: Mapping[str, Any]) -> Any:
-    from .backbone import QwenVLBackbone, load_backbone
-    from .model import DiffAdapterVLA
+    from diffadapter_agent.model.backbone import QwenVLBackbone, load_backbone
+    from diffadapter_agent.model.vla import DiffAdapterVLA
 
     config = DiffAdapterConfig.from_dict({**setup["model"], "dtype": setup["backbone_dtype"]})
     if setup["backbone"] == TINY:
-        from .backbone.tiny import build_tiny_backbone
+        from diffadapter_agent.model.backbone.tiny import build_tiny_backbone
 
         vlm, processor = build_tiny_backbone(int(setup["backbone_seed"]), num_layers=int(setup["backbone_layers"]),
                                              dtype=config.torch_dtype)

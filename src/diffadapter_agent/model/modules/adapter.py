@@ -29,7 +29,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from diffadapter_agent.modules.embedding import init_linear_
+from diffadapter_agent.model.modules.embedding import init_linear_
 
 Memory = Tuple[torch.Tensor, torch.Tensor]  # cross-attention keys and values, each (B, heads, Lc, head_dim)
 

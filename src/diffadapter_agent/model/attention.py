@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-from diffadapter_agent.config import ATTENTION_MODES
+from diffadapter_agent.model.config import ATTENTION_MODES
 
 
 def _check_valid(valid: torch.Tensor) -> torch.Tensor:

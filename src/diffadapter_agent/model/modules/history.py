@@ -29,7 +29,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from diffadapter_agent.modules.embedding import init_linear_
+from diffadapter_agent.model.modules.embedding import init_linear_
 
 DESCRIPTOR_DIM = 7
 STATUS_DIM = 8  # current ego status: velocity x, y [m/s], acceleration x, y [m/s^2], command one-hot (4)

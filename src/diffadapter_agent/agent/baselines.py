@@ -21,9 +21,9 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
-from .distributed import check_device
-from .navsim_compat import (
+from diffadapter_agent.model.checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
+from diffadapter_agent.distributed import check_device
+from diffadapter_agent.agent.navsim_compat import (
     NUM_POSES,
     POSE_INTERVAL_S,
     AbstractAgent,

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from diffadapter_agent.config import resolve_dtype
+from diffadapter_agent.model.config import resolve_dtype
 
 # the VLM families the wrapper drives (model_type -> class); the paper's backbone is Qwen3-VL
 MODEL_CLASSES = {"qwen3_vl": Qwen3VLForConditionalGeneration, "qwen2_5_vl": Qwen2_5_VLForConditionalGeneration}
@@ -297,7 +297,7 @@ def load_backbone(source: Union[str, Path], *, dtype: str = "bfloat16", attn_imp
         default_processor = source
     processor = None
     if with_processor:
-        from diffadapter_agent.backbone.processor import load_processor
+        from diffadapter_agent.model.backbone.processor import load_processor
 
         proc_source = processor_source if processor_source is not None else default_processor
         if proc_source is None:

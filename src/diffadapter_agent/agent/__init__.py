@@ -1,0 +1,26 @@
+"""The agent layer: DiffAdapterVLA and the reference agents behind NAVSIM's agent interface.
+
+    diffadapter.py    `DiffAdapterAgent`, DiffAdapterVLA as a NAVSIM agent
+    feature_cache.py  the on-disk feature cache training reads
+    baselines.py      constant velocity, ego-status MLP, log replay, PDM-Closed
+    navsim_compat.py  NAVSIM's base classes, or stand-ins when NAVSIM is not installed
+
+`diffadapter_agent.agent:DiffAdapterAgent` (and the Hydra `_target_` `diffadapter_agent.agent.DiffAdapterAgent`)
+resolve here; the names are imported lazily, so importing a baseline does not load the model layer.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "DiffAdapterAgent": "diffadapter_agent.agent.diffadapter",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'diffadapter_agent.agent' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
