@@ -36,8 +36,8 @@ from .distributed import (DistInfo, average_gradients, broadcast_parameters, ini
                           shutdown)
 from .distributed import agree as _agree
 from .distributed import barrier as _barrier
-from diffadapter_agent.agent.feature_cache import (INDEX_KEY, CacheEntry, FeatureCache, FeatureDataset, build_feature_cache,
-                       split_features_targets)
+from diffadapter_agent.agent.feature_cache import (INDEX_KEY, CacheEntry, FeatureCache, FeatureDataset,
+                                                   build_feature_cache, split_features_targets)
 from .optim import OptimConfig, build_optimizer, build_scheduler, lr_at
 
 

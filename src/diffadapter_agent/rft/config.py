@@ -14,7 +14,8 @@ from typing import Any, Mapping, Protocol
 
 import torch
 
-from diffadapter_agent.model.checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
+from diffadapter_agent.model.checkpoint import (load_checkpoint, load_trainable_weights, save_checkpoint,
+                                               trainable_state_dict)
 from diffadapter_agent.model.diffusion.samplers import SamplerConfig, StochasticSamplerConfig
 from .grpo import GRPOConfig
 from .losses import AnchorConfig, LogProbConfig
