@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from diffadapter_agent.agent.diffadapter import DiffAdapterAgent, decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
+from diffadapter_agent.agent import DiffAdapterAgent
+from diffadapter_agent.agent.processor import decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
 from diffadapter_agent.model.checkpoint import CheckpointError
 from diffadapter_agent.model.diffusion import fit_pose_normalizer
 from diffadapter_agent.agent.navsim_compat import Trajectory
@@ -55,7 +56,7 @@ def test_features_round_trip_pixels_and_navsim_default_collate(agent):
     feats = agent.build_features(_input())
     assert feats["input_ids"].shape == (512,) and feats["position_ids"].shape == (3, 512)
     assert feats["pixel_values_u8"].dtype == torch.uint8 and feats["attention_mask"][0] == 0  # left padded
-    image_processor = agent._processor.image_processor
+    image_processor = agent.processor.image_processor
     floats = decode_pixels(feats["pixel_values_u8"], image_processor)
     assert torch.equal(encode_pixels(floats, image_processor)["pixel_values_u8"], feats["pixel_values_u8"])
     # NAVSIM's DataLoader stacks every feature (default collate); forward must accept that layout too.
@@ -157,7 +158,7 @@ def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(ag
 
 def test_bf16_backbone_runs_float32_heads_close_to_the_float32_agent(agent, tmp_path):
     """Issue 11: over a bf16 backbone the heads stay float32; a float32-trained checkpoint samples nearly the same."""
-    from diffadapter_agent.agent.diffadapter import backbone_fingerprint
+    from diffadapter_agent.model.checkpoint import backbone_fingerprint
 
     live = DiffAdapterAgent(seed=3)  # the fixture's setup, with every branch live (off the zero-initialised gates)
     live.set_normalizer(agent.normalizer)
@@ -276,6 +277,6 @@ def test_noise_seed_reads_tokens_grid_and_pixel_codes_in_any_batch_layout(agent)
     assert scene_noise_seed(3, ids[:-1], grid, codes) != seeds[0]
     # fixed encodings: the same integers in another dtype or byte order give the same seed
     assert scene_noise_seed(3, ids.astype(">i8"), grid.astype(np.int32), codes) == seeds[0]
-    floats = decode_pixels(one["pixel_values_u8"], agent._processor.image_processor).numpy()
+    floats = decode_pixels(one["pixel_values_u8"], agent.processor.image_processor).numpy()
     assert scene_noise_seed(3, ids, grid, floats) == scene_noise_seed(3, ids, grid, floats.astype(">f4"))
     assert 0 <= seeds[0] < 2 ** 63

@@ -1,7 +1,12 @@
 """The agent layer: DiffAdapterVLA and the reference agents behind NAVSIM's agent interface.
 
-    diffadapter.py    `DiffAdapterAgent`, DiffAdapterVLA as a NAVSIM agent
+    diffadapter.py    `DiffAdapterAgent`, the NAVSIM adapter (interface methods, checkpoints) over the model layer
+    setup.py          `AgentSetup`: the validated setup of an agent (backbone, model config, prompt/pixel bounds,
+                      schedule, sampler), as constructor arguments and as a checkpoint's `config`
+    processor.py      `FeatureProcessor`: AgentInput -> per-scene feature tensors -> `ConditionFeatures`
+                      (prompt, padding, collate, uint8 pixel codec, feature fingerprint, per-scene noise seeds)
     feature_cache.py  the on-disk feature cache training reads
+    targets.py        `TrajectoryTargetBuilder`, the one NAVSIM target builder (logged future poses)
     baselines.py      constant velocity, ego-status MLP, log replay, PDM-Closed
     navsim_compat.py  NAVSIM's base classes, or stand-ins when NAVSIM is not installed
 
@@ -15,6 +20,8 @@ from typing import Any
 
 _EXPORTS = {
     "DiffAdapterAgent": "diffadapter_agent.agent.diffadapter",
+    "AgentSetup": "diffadapter_agent.agent.setup",
+    "FeatureProcessor": "diffadapter_agent.agent.processor",
 }
 
 __all__ = sorted(_EXPORTS)

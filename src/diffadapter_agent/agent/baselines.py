@@ -21,8 +21,6 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from diffadapter_agent.model.checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
-from diffadapter_agent.distributed import check_device
 from diffadapter_agent.agent.navsim_compat import (
     NUM_POSES,
     POSE_INTERVAL_S,
@@ -34,14 +32,14 @@ from diffadapter_agent.agent.navsim_compat import (
     init_abstract_agent,
     make_trajectory,
 )
+from diffadapter_agent.agent.targets import TrajectoryTargetBuilder, future_poses
+from diffadapter_agent.distributed import check_device
+from diffadapter_agent.model.checkpoint import (load_checkpoint, load_trainable_weights, save_checkpoint,
+                                               trainable_state_dict)
+from navsim_bridge.paths import resolve_paths
+from navsim_bridge.scenes import SceneLoader
 
 PDM_REFERENCE_INTERVAL_S = 0.1  # [s] spacing of the cached PDM-Closed poses
-
-
-def _future_poses(scene: Any, num_poses: int = NUM_POSES) -> np.ndarray:
-    """(num_poses, 3) logged future poses relative to the current rear axle, from a NAVSIM or bridge scene."""
-    result = scene.get_future_trajectory(num_poses)
-    return np.asarray(getattr(result, "poses", result), dtype=np.float64)
 
 
 class ConstantVelocityAgent(AbstractAgent):
@@ -89,16 +87,6 @@ class EgoStatusFeatureBuilder(AbstractFeatureBuilder):
             np.asarray(status.driving_command, dtype=np.float32).reshape(4),
         ])
         return {"ego_status": torch.from_numpy(values)}
-
-
-class TrajectoryTargetBuilder(AbstractTargetBuilder):
-    """`trajectory` (8, 3) float32: the logged future poses relative to the current rear axle."""
-
-    def get_unique_name(self) -> str:
-        return "trajectory_target"
-
-    def compute_targets(self, scene: Any) -> Dict[str, torch.Tensor]:
-        return {"trajectory": torch.from_numpy(_future_poses(scene).astype(np.float32))}
 
 
 class EgoStatusMLPAgent(AbstractAgent):
@@ -226,7 +214,7 @@ class LogReplayAgent(AbstractAgent):
     def compute_trajectories(self, agent_inputs: Sequence[Any], scenes: Optional[Sequence[Any]] = None) -> np.ndarray:
         if scenes is None:
             raise ValueError("log_replay is privileged: it needs the scenes (requires_scene=True)")
-        return np.stack([_future_poses(s) for s in scenes]).astype(np.float32)
+        return np.stack([future_poses(s) for s in scenes]).astype(np.float32)
 
     def compute_trajectory(self, agent_input: Any, scene: Any = None) -> Trajectory:
         return make_trajectory(self.compute_trajectories([agent_input], [scene])[0])
@@ -289,14 +277,11 @@ class PDMClosedAgent(AbstractAgent):
 def ego_status_training_data(split_name: str, data_root: Optional[str] = None,
                              max_scenes: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(ego_status (N, 8), trajectory (N, 8, 3)) of every scene of a split, read from the logs (no images)."""
-    from navsim_bridge.paths import resolve_paths
-    from navsim_bridge.scenes import SceneLoader
-
     loader = SceneLoader.for_split_name(split_name, resolve_paths(data_root), max_scenes)
     builder = EgoStatusFeatureBuilder()
     features, targets = [], []
     for token in loader.tokens:
         window = loader.get_scene(token)
         features.append(builder.compute_features(window.get_agent_input(None, camera_names=()))["ego_status"])
-        targets.append(torch.from_numpy(_future_poses(window).astype(np.float32)))
+        targets.append(torch.from_numpy(future_poses(window).astype(np.float32)))
     return torch.stack(features), torch.stack(targets)

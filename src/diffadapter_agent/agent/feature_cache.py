@@ -17,11 +17,14 @@ import os
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from navsim_bridge.scenes import SceneLoader
 
 CACHE_FORMAT = "diffadapter-feature-cache/v1"
 INFO_FILE = "cache_info.json"
@@ -116,10 +119,6 @@ def build_feature_cache(cache: FeatureCache, split: Any, paths: Any, feature_fn:
     files and rebuilds unreadable ones (slower; use after a crash). `shard=(rank, world)`: build only every
     world-th missing scene (distributed ranks share the work); the returned entries are then this shard's.
     """
-    from tqdm import tqdm
-
-    from navsim_bridge.scenes import SceneLoader
-
     scene_filter = split.scene_filter if max_scenes is None else replace(split.scene_filter, max_scenes=max_scenes)
     loader = SceneLoader(paths.log_dir(split.data_split), scene_filter, paths.sensor_dir(split.data_split))
     entries, failures = [], []
@@ -178,9 +177,3 @@ def split_features_targets(item: Mapping[str, torch.Tensor]) -> Tuple[Dict[str, 
     features = {k: v for k, v in item.items() if k not in (TARGET_KEY, INDEX_KEY)}
     return features, item[TARGET_KEY]
 
-
-def entries_by_log(entries: Iterable[CacheEntry]) -> Dict[str, List[CacheEntry]]:
-    groups: Dict[str, List[CacheEntry]] = {}
-    for e in entries:
-        groups.setdefault(e.log_name, []).append(e)
-    return groups

@@ -1,8 +1,12 @@
 """The model layer: DiffAdapterVLA and everything it is built from, with no NAVSIM in sight.
 
     config.py      `DiffAdapterConfig` (what shapes the network) and dtype names
-    vla.py         `DiffAdapterVLA` (frozen backbone + trainable heads), `ConditionCache`
-    attention.py   the asymmetric joint mask; checkpoint.py: the checkpoint directory format;
+    vla.py         `DiffAdapterVLA` (frozen backbone + trainable heads): `encode_condition`, `predict_eps`;
+                   `ConditionCache`, the per-scene-batch condition, with `stack` / `unbatch`
+    planner.py     `DiffusionPlanner`: the network + noise schedule + sampler + pose normalisation, i.e.
+                   batched sampling and the training loss on `ConditionFeatures`
+    attention.py   the asymmetric joint mask
+    checkpoint.py  the checkpoint directory format (docs/checkpoint-format.md), the backbone fingerprint
     params.py      parameter accounting (`python -m diffadapter_agent.model.params`)
     backbone/      the frozen Qwen3-VL (wrapper, tiny offline model, prompt -> `ConditionFeatures`)
     modules/       the trainable modules (trajectory embedding, history encoder, DiffAdapter, readout)
@@ -19,6 +23,7 @@ _EXPORTS = {
     "DiffAdapterConfig": "diffadapter_agent.model.config",
     "DiffAdapterVLA": "diffadapter_agent.model.vla",
     "ConditionCache": "diffadapter_agent.model.vla",
+    "DiffusionPlanner": "diffadapter_agent.model.planner",
 }
 
 __all__ = sorted(_EXPORTS)

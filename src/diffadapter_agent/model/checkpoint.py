@@ -18,6 +18,7 @@ never sees half a checkpoint. Loading is strict: a missing, unexpected or mis-sh
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -241,6 +243,34 @@ def load_trainable_weights(module: torch.nn.Module, checkpoint: Checkpoint) -> N
 
 
 # ----------------------------------------------------------------------------------------------------- resuming
+
+
+def backbone_fingerprint(backbone: torch.nn.Module, *, legacy: bool = False) -> str:
+    """Hash of a few frozen tensors: tells whether a checkpoint was trained on this very backbone.
+
+    The values are hashed at bf16 precision, so the same weights loaded in float32, bf16 or float64 give the same
+    fingerprint (a head trained over a float32 backbone runs over its bf16 copy). `legacy=True`: the hash that
+    checkpoints written before this rule hold (values rounded to 4 decimals, which depends on the dtype).
+    """
+    digest = hashlib.sha256()
+    named = dict(backbone.named_parameters())
+    for name in sorted(named)[:: max(1, len(named) // 8)][:8]:
+        values = named[name].detach().reshape(-1)[:1024]
+        digest.update(name.encode())
+        if legacy:
+            digest.update(np.round(values.float().cpu().numpy(), 4).tobytes())
+        else:
+            digest.update(values.to(torch.bfloat16).float().cpu().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def check_backbone_fingerprint(checkpoint: Checkpoint, backbone: torch.nn.Module, backbone_name: str) -> None:
+    """CheckpointError when `meta.backbone_fingerprint` names another backbone (either hash rule matches)."""
+    stored = checkpoint.meta.get("backbone_fingerprint")
+    accepted = (backbone_fingerprint(backbone), backbone_fingerprint(backbone, legacy=True))
+    if stored is not None and stored not in accepted:
+        raise CheckpointError(f"{checkpoint.path} was trained on a different backbone than {backbone_name!r} "
+                              f"(fingerprint mismatch)")
 
 
 def flatten_optimizer_state(optimizer: torch.optim.Optimizer) -> tuple[Dict[str, torch.Tensor], Dict[str, Any]]:

@@ -33,7 +33,7 @@ condition states, so their joint and fast paths are the same computation.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Dict, Iterator, List, Optional, Tuple, Union
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import nn
@@ -79,6 +79,54 @@ class ConditionCache:
     @property
     def condition_length(self) -> int:
         return int(self.valid.shape[1])
+
+    def unbatch(self) -> List["ConditionCache"]:
+        """One single-scene cache per scene, trimmed to its valid tokens, on the CPU, without g_t / adapter memory.
+
+        The frozen part of the condition: a trainer may keep it per scene and `stack` it back every epoch.
+        """
+        out = []
+        for b in range(self.batch_size):
+            cols = torch.nonzero(self.valid[b]).reshape(-1)
+            cut = slice(int(cols[0]), int(cols[-1]) + 1)  # left padding: one contiguous valid run
+            out.append(ConditionCache(
+                keys=tuple(k[b:b + 1, :, cut].cpu() for k in self.keys),
+                values=tuple(v[b:b + 1, :, cut].cpu() for v in self.values),
+                hidden=tuple(h[b:b + 1, cut].cpu() for h in self.hidden),
+                split_hidden=self.split_hidden[b:b + 1, cut].cpu(), valid=self.valid[b:b + 1, cut].cpu(),
+                position_ids=self.position_ids[:, b:b + 1, cut].cpu(),
+                next_position=self.next_position[b:b + 1].cpu()))
+        return out
+
+    @classmethod
+    def stack(cls, parts: Sequence["ConditionCache"], device: Optional[torch.device] = None,
+              history: Optional[torch.Tensor] = None) -> "ConditionCache":
+        """One batch from caches (e.g. `unbatch` parts), each left-padded to the longest condition, on `device`.
+
+        `history`: the batch's g_t (B, D) (a part's own g_t is not kept: it depends on trainable weights).
+        """
+        if not parts:
+            raise ValueError("ConditionCache.stack needs at least one cache")
+        length = max(p.condition_length for p in parts)
+
+        def join(tensors: Sequence[torch.Tensor], dim: int, batch_dim: int = 0) -> torch.Tensor:
+            padded = []
+            for t in tensors:  # pad `dim` on the left with zeros (False for the validity mask)
+                missing = length - t.shape[dim]
+                if missing:
+                    shape = list(t.shape)
+                    shape[dim] = missing
+                    t = torch.cat([torch.zeros(shape, dtype=t.dtype, device=t.device), t], dim=dim)
+                padded.append(t)
+            return torch.cat(padded, dim=batch_dim).to(device)
+
+        layers = range(len(parts[0].keys))
+        return cls(keys=tuple(join([p.keys[j] for p in parts], 2) for j in layers),
+                   values=tuple(join([p.values[j] for p in parts], 2) for j in layers),
+                   hidden=tuple(join([p.hidden[j] for p in parts], 1) for j in layers),
+                   split_hidden=join([p.split_hidden for p in parts], 1), valid=join([p.valid for p in parts], 1),
+                   position_ids=join([p.position_ids for p in parts], 2, batch_dim=1),
+                   next_position=torch.cat([p.next_position for p in parts]).to(device), history=history)
 
 
 @dataclass(frozen=True)
@@ -177,13 +225,26 @@ class DiffAdapterVLA(nn.Module):
             position_ids=features.position_ids, mm_token_type_ids=features.mm_token_type_ids,
             pixel_values=features.pixel_values, image_grid_thw=features.image_grid_thw,
             num_late=self.config.num_late_layers)
-        history = None
-        if self.history_encoder is not None:
-            history = self.history_encoder(features.history_poses, features.history_valid, features.history_rho,
-                                           features.ego_status)
         return ConditionCache(keys=stream.keys, values=stream.values, hidden=stream.hidden,
                               split_hidden=stream.split_hidden, valid=valid, position_ids=features.position_ids,
-                              next_position=next_free_position(features.position_ids, valid), history=history)
+                              next_position=next_free_position(features.position_ids, valid),
+                              history=self._encode_history(features))
+
+    def stack_condition(self, parts: Sequence[ConditionCache], features: ConditionFeatures) -> ConditionCache:
+        """`encode_condition` from frozen parts (`ConditionCache.unbatch` of an earlier call) plus a fresh g_t.
+
+        Only the history fields of `features` are read (its `pixel_values` may be None); same result as
+        `encode_condition(features)` without the VLM forward.
+        """
+        device = self.backbone.text_model.embed_tokens.weight.device
+        return ConditionCache.stack(parts, device, history=self._encode_history(features.to(device)))
+
+    def _encode_history(self, features: ConditionFeatures) -> Optional[torch.Tensor]:
+        """g_t (B, D) of the history encoder (with grad), or None without one."""
+        if self.history_encoder is None:
+            return None
+        return self.history_encoder(features.history_poses, features.history_valid, features.history_rho,
+                                    features.ego_status)
 
     def _condition_source(self, cache: ConditionCache, j: int) -> torch.Tensor:
         """The condition states adapter j reads on the cached path: late layer j, or the final layer."""
