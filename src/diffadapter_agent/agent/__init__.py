@@ -11,23 +11,18 @@
     navsim_compat.py  NAVSIM's base classes, or stand-ins when NAVSIM is not installed
 
 `diffadapter_agent.agent:DiffAdapterAgent` (and the Hydra `_target_` `diffadapter_agent.agent.DiffAdapterAgent`)
-resolve here; the names are imported lazily, so importing a baseline does not load the model layer.
+resolve here. The agent is imported on first use: the baselines need neither transformers nor the model layer.
 """
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
-_EXPORTS = {
-    "DiffAdapterAgent": "diffadapter_agent.agent.diffadapter",
-    "AgentSetup": "diffadapter_agent.agent.setup",
-    "FeatureProcessor": "diffadapter_agent.agent.processor",
-}
-
-__all__ = sorted(_EXPORTS)
+__all__ = ["DiffAdapterAgent"]
 
 
 def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'diffadapter_agent.agent' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
+    if name == "DiffAdapterAgent":  # lazily: transformers (the `model` extra) is needed only from here
+        from diffadapter_agent.agent.diffadapter import DiffAdapterAgent
+
+        return DiffAdapterAgent
+    raise AttributeError(f"module 'diffadapter_agent.agent' has no attribute {name!r}")

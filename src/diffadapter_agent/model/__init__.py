@@ -12,24 +12,6 @@
     modules/       the trainable modules (trajectory embedding, history encoder, DiffAdapter, readout)
     diffusion/     noise schedule, samplers, pose normalisation
 
-The main names are imported lazily, so `import diffadapter_agent.model.diffusion` does not pull in transformers.
+Nothing is imported here, so `import diffadapter_agent.model.diffusion` does not pull in transformers (the main
+names are exported lazily by `diffadapter_agent` itself).
 """
-from __future__ import annotations
-
-import importlib
-from typing import Any
-
-_EXPORTS = {
-    "DiffAdapterConfig": "diffadapter_agent.model.config",
-    "DiffAdapterVLA": "diffadapter_agent.model.vla",
-    "ConditionCache": "diffadapter_agent.model.vla",
-    "DiffusionPlanner": "diffadapter_agent.model.planner",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'diffadapter_agent.model' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
