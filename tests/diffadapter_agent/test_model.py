@@ -270,3 +270,29 @@ def test_ego_status_option_is_off_by_default_and_reaches_the_history_feature(bac
         model.encode_condition(dataclasses.replace(feats, ego_status=None))
     with pytest.raises(ValueError, match="use_history_encoder"):
         DiffAdapterConfig.tiny(ego_status_input=True, use_history_encoder=False)
+
+
+def test_condition_cache_unbatch_then_stack_gives_the_batch_back(backbone, model):
+    """`ConditionCache.unbatch` -> `stack` (the memoised-condition path) equals `encode_condition` of the batch."""
+    samples = random_planning_samples(3, seed=9)
+    batch = build_features(samples, backbone.processor, backbone, padding_side="left")
+    assert not batch.attention_mask.bool().all()  # prompts of different lengths: the parts get re-padded
+    cache = model.encode_condition(batch)
+    parts = cache.unbatch()
+    lengths = batch.attention_mask.sum(dim=1).tolist()
+    assert [p.batch_size for p in parts] == [1, 1, 1] and [p.condition_length for p in parts] == lengths
+    assert all(p.history is None and p.valid.all() and p.keys[0].device.type == "cpu" for p in parts)
+    # a part is the batch's valid columns of its scene, bit for bit
+    last = parts[0].condition_length
+    assert torch.equal(parts[0].keys[1][0], cache.keys[1][0, :, -last:])
+    assert torch.equal(parts[0].position_ids[:, 0], cache.position_ids[:, 0, -last:])
+    stacked = model.stack_condition(parts, batch)
+    assert torch.equal(stacked.valid, cache.valid) and torch.equal(stacked.next_position, cache.next_position)
+    assert torch.equal(stacked.position_ids, cache.position_ids.masked_fill(~cache.valid[None], 0))
+    assert torch.equal(stacked.history, cache.history) and stacked.history.requires_grad
+    x, s = noisy(3 * N)
+    assert (model.predict_eps(stacked, x, s) - model.predict_eps(cache, x, s)).abs().max().item() <= 1e-12
+    reordered = model.stack_condition(parts[::-1], build_features(samples[::-1], backbone.processor, backbone))
+    assert (model.predict_eps(reordered, x, s)[:N] - model.predict_eps(cache, x, s)[-N:]).abs().max().item() <= 1e-12
+    with pytest.raises(ValueError, match="at least one"):
+        type(cache).stack([])

@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig,
@@ -29,6 +30,7 @@ from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLF
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
 from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
+from diffadapter_agent.model.backbone.prompt import EgoStatusSample, PlanningSample
 
 SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>")
@@ -171,10 +173,6 @@ def random_planning_samples(num: int, seed: int = 0, sizes: Sequence[Tuple[int, 
 
     Image sizes cycle through `sizes` (H, W) [px]; poses are a noisy straight drive ending at the origin.
     """
-    import numpy as np
-
-    from diffadapter_agent.model.backbone.prompt import EgoStatusSample, PlanningSample
-
     rng = np.random.default_rng(seed)
     samples = []
     for i in range(num):

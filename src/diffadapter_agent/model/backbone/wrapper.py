@@ -32,9 +32,11 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
 import torch
+from safetensors import safe_open
 from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
+from diffadapter_agent.model.backbone.processor import load_processor
 from diffadapter_agent.model.config import resolve_dtype
 
 # the VLM families the wrapper drives (model_type -> class); the paper's backbone is Qwen3-VL
@@ -202,8 +204,6 @@ def _is_alpamayo_dir(source: Union[str, Path]) -> bool:
 
 def _checkpoint_tensor_shape(directory: Path, key: str) -> Optional[Tuple[int, ...]]:
     """Shape of `key` in the directory's safetensors (single file or sharded index), without loading it."""
-    from safetensors import safe_open
-
     index = directory / "model.safetensors.index.json"
     if index.is_file():
         shard = _read_json(index).get("weight_map", {}).get(key)
@@ -297,8 +297,6 @@ def load_backbone(source: Union[str, Path], *, dtype: str = "bfloat16", attn_imp
         default_processor = source
     processor = None
     if with_processor:
-        from diffadapter_agent.model.backbone.processor import load_processor
-
         proc_source = processor_source if processor_source is not None else default_processor
         if proc_source is None:
             raise ValueError("with_processor=True needs processor_source when vlm_config is a config object")
@@ -311,8 +309,6 @@ def load_backbone(source: Union[str, Path], *, dtype: str = "bfloat16", attn_imp
 
 def _non_vlm_prefixes(directory: Path) -> Tuple[str, ...]:
     """Top-level prefixes of the checkpoint's non-VLM modules (``expert.``, ``action_in_proj.``, ...), ignored."""
-    from safetensors import safe_open
-
     heads = set()
     for file in sorted(directory.glob("*.safetensors")):
         with safe_open(str(file), framework="pt") as handle:
