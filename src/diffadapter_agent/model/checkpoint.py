@@ -25,7 +25,7 @@ import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -217,15 +217,16 @@ def check_state_dict(expected: Mapping[str, torch.Tensor], found: Mapping[str, t
     unexpected = sorted(set(found) - set(expected))
     misshaped = [f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(expected[k].shape)}"
                  for k in sorted(set(expected) & set(found)) if tuple(found[k].shape) != tuple(expected[k].shape)]
-    problems = []
-    if missing:
-        problems.append(f"missing keys {_clip(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys {_clip(unexpected)}")
-    if misshaped:
-        problems.append(f"mis-shaped keys {_clip(misshaped)}")
+    problems = key_problems(missing, unexpected, misshaped)
     if problems:
         raise CheckpointError(f"{source} does not fit the model: " + "; ".join(problems))
+
+
+def key_problems(missing: Sequence[str], unexpected: Sequence[str], misshaped: Sequence[str], *,
+                 missing_label: str = "missing keys") -> List[str]:
+    """The parts of a strict-load error: each non-empty list of keys under its name, at most 8 keys shown."""
+    named = ((missing_label, missing), ("unexpected keys", unexpected), ("mis-shaped keys", misshaped))
+    return [f"{label} {_clip(list(keys))}" for label, keys in named if keys]
 
 
 def _clip(items: list, limit: int = 8) -> str:

@@ -37,6 +37,7 @@ from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from diffadapter_agent.model.backbone.processor import load_processor
+from diffadapter_agent.model.checkpoint import key_problems
 from diffadapter_agent.model.config import resolve_dtype
 
 # the VLM families the wrapper drives (model_type -> class); the paper's backbone is Qwen3-VL
@@ -222,13 +223,7 @@ def _check_loading_info(source: Any, info: Dict[str, Any], *, ignore_unexpected_
     missing = sorted(info.get("missing_keys", ()))
     mismatched = sorted(str(item) for item in info.get("mismatched_keys", ()))
     unexpected = sorted(k for k in info.get("unexpected_keys", ()) if not k.startswith(ignore_unexpected_prefixes))
-    problems = []
-    if missing:
-        problems.append(f"missing backbone keys {missing[:8]}{' ...' if len(missing) > 8 else ''}")
-    if mismatched:
-        problems.append(f"mis-shaped keys {mismatched[:8]}")
-    if unexpected:
-        problems.append(f"unexpected keys {unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}")
+    problems = key_problems(missing, unexpected, mismatched, missing_label="missing backbone keys")
     if info.get("error_msgs"):
         problems.append(f"errors {list(info['error_msgs'])[:4]}")
     if problems:
