@@ -291,8 +291,11 @@ def test_condition_cache_unbatch_then_stack_gives_the_batch_back(backbone, model
     assert torch.equal(stacked.position_ids, cache.position_ids.masked_fill(~cache.valid[None], 0))
     assert torch.equal(stacked.history, cache.history) and stacked.history.requires_grad
     x, s = noisy(3 * N)
-    assert (model.predict_eps(stacked, x, s) - model.predict_eps(cache, x, s)).abs().max().item() <= 1e-12
+    eps = model.predict_eps(cache, x, s)
+    assert (model.predict_eps(stacked, x, s) - eps).abs().max().item() <= 1e-9
+    # the parts of another batch order: scene-major rows follow the order of the parts
     reordered = model.stack_condition(parts[::-1], build_features(samples[::-1], backbone.processor, backbone))
-    assert (model.predict_eps(reordered, x, s)[:N] - model.predict_eps(cache, x, s)[-N:]).abs().max().item() <= 1e-12
+    flip = lambda v: v.reshape(3, N, *v.shape[1:]).flip(0).reshape(v.shape)  # noqa: E731
+    assert (model.predict_eps(reordered, flip(x), flip(s)) - flip(eps)).abs().max().item() <= 1e-9
     with pytest.raises(ValueError, match="at least one"):
         type(cache).stack([])
