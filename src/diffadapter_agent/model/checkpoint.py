@@ -18,14 +18,16 @@ never sees half a checkpoint. Loading is strict: a missing, unexpected or mis-sh
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -215,15 +217,16 @@ def check_state_dict(expected: Mapping[str, torch.Tensor], found: Mapping[str, t
     unexpected = sorted(set(found) - set(expected))
     misshaped = [f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(expected[k].shape)}"
                  for k in sorted(set(expected) & set(found)) if tuple(found[k].shape) != tuple(expected[k].shape)]
-    problems = []
-    if missing:
-        problems.append(f"missing keys {_clip(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys {_clip(unexpected)}")
-    if misshaped:
-        problems.append(f"mis-shaped keys {_clip(misshaped)}")
+    problems = key_problems(missing, unexpected, misshaped)
     if problems:
         raise CheckpointError(f"{source} does not fit the model: " + "; ".join(problems))
+
+
+def key_problems(missing: Sequence[str], unexpected: Sequence[str], misshaped: Sequence[str], *,
+                 missing_label: str = "missing keys") -> List[str]:
+    """The parts of a strict-load error: each non-empty list of keys under its name, at most 8 keys shown."""
+    named = ((missing_label, missing), ("unexpected keys", unexpected), ("mis-shaped keys", misshaped))
+    return [f"{label} {_clip(list(keys))}" for label, keys in named if keys]
 
 
 def _clip(items: list, limit: int = 8) -> str:
@@ -241,6 +244,34 @@ def load_trainable_weights(module: torch.nn.Module, checkpoint: Checkpoint) -> N
 
 
 # ----------------------------------------------------------------------------------------------------- resuming
+
+
+def backbone_fingerprint(backbone: torch.nn.Module, *, legacy: bool = False) -> str:
+    """Hash of a few frozen tensors: tells whether a checkpoint was trained on this very backbone.
+
+    The values are hashed at bf16 precision, so the same weights loaded in float32, bf16 or float64 give the same
+    fingerprint (a head trained over a float32 backbone runs over its bf16 copy). `legacy=True`: the hash that
+    checkpoints written before this rule hold (values rounded to 4 decimals, which depends on the dtype).
+    """
+    digest = hashlib.sha256()
+    named = dict(backbone.named_parameters())
+    for name in sorted(named)[:: max(1, len(named) // 8)][:8]:
+        values = named[name].detach().reshape(-1)[:1024]
+        digest.update(name.encode())
+        if legacy:
+            digest.update(np.round(values.float().cpu().numpy(), 4).tobytes())
+        else:
+            digest.update(values.to(torch.bfloat16).float().cpu().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def check_backbone_fingerprint(checkpoint: Checkpoint, backbone: torch.nn.Module, backbone_name: str) -> None:
+    """CheckpointError when `meta.backbone_fingerprint` names another backbone (either hash rule matches)."""
+    stored = checkpoint.meta.get("backbone_fingerprint")
+    accepted = (backbone_fingerprint(backbone), backbone_fingerprint(backbone, legacy=True))
+    if stored is not None and stored not in accepted:
+        raise CheckpointError(f"{checkpoint.path} was trained on a different backbone than {backbone_name!r} "
+                              f"(fingerprint mismatch)")
 
 
 def flatten_optimizer_state(optimizer: torch.optim.Optimizer) -> tuple[Dict[str, torch.Tensor], Dict[str, Any]]:

@@ -32,10 +32,13 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
 import torch
+from safetensors import safe_open
 from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from diffadapter_agent.config import resolve_dtype
+from diffadapter_agent.model.backbone.processor import load_processor
+from diffadapter_agent.model.checkpoint import key_problems
+from diffadapter_agent.model.config import resolve_dtype
 
 # the VLM families the wrapper drives (model_type -> class); the paper's backbone is Qwen3-VL
 MODEL_CLASSES = {"qwen3_vl": Qwen3VLForConditionalGeneration, "qwen2_5_vl": Qwen2_5_VLForConditionalGeneration}
@@ -202,8 +205,6 @@ def _is_alpamayo_dir(source: Union[str, Path]) -> bool:
 
 def _checkpoint_tensor_shape(directory: Path, key: str) -> Optional[Tuple[int, ...]]:
     """Shape of `key` in the directory's safetensors (single file or sharded index), without loading it."""
-    from safetensors import safe_open
-
     index = directory / "model.safetensors.index.json"
     if index.is_file():
         shard = _read_json(index).get("weight_map", {}).get(key)
@@ -222,13 +223,7 @@ def _check_loading_info(source: Any, info: Dict[str, Any], *, ignore_unexpected_
     missing = sorted(info.get("missing_keys", ()))
     mismatched = sorted(str(item) for item in info.get("mismatched_keys", ()))
     unexpected = sorted(k for k in info.get("unexpected_keys", ()) if not k.startswith(ignore_unexpected_prefixes))
-    problems = []
-    if missing:
-        problems.append(f"missing backbone keys {missing[:8]}{' ...' if len(missing) > 8 else ''}")
-    if mismatched:
-        problems.append(f"mis-shaped keys {mismatched[:8]}")
-    if unexpected:
-        problems.append(f"unexpected keys {unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}")
+    problems = key_problems(missing, unexpected, mismatched, missing_label="missing backbone keys")
     if info.get("error_msgs"):
         problems.append(f"errors {list(info['error_msgs'])[:4]}")
     if problems:
@@ -297,8 +292,6 @@ def load_backbone(source: Union[str, Path], *, dtype: str = "bfloat16", attn_imp
         default_processor = source
     processor = None
     if with_processor:
-        from diffadapter_agent.backbone.processor import load_processor
-
         proc_source = processor_source if processor_source is not None else default_processor
         if proc_source is None:
             raise ValueError("with_processor=True needs processor_source when vlm_config is a config object")
@@ -311,8 +304,6 @@ def load_backbone(source: Union[str, Path], *, dtype: str = "bfloat16", attn_imp
 
 def _non_vlm_prefixes(directory: Path) -> Tuple[str, ...]:
     """Top-level prefixes of the checkpoint's non-VLM modules (``expert.``, ``action_in_proj.``, ...), ignored."""
-    from safetensors import safe_open
-
     heads = set()
     for file in sorted(directory.glob("*.safetensors")):
         with safe_open(str(file), framework="pt") as handle:
