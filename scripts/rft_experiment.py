@@ -150,7 +150,7 @@ def blank_camera_world(source: Path, root: Path) -> Path:
 def ensure_sft(args, data_root: Path, exp_root: Path, out: Path) -> Path:
     if args.sft_checkpoint:
         return Path(args.sft_checkpoint)
-    from diffadapter_agent.train import TrainConfig, train
+    from diffadapter_agent.training.sft import TrainConfig, train
 
     from diffadapter_agent.demo import DemoConfig
 
@@ -222,10 +222,10 @@ def sampler_scores(checkpoint: Path, data_root: Path, exp_root: Path, chains, sp
 
     from diffadapter_agent.agent import DiffAdapterAgent
     from diffadapter_agent.diffusion.samplers import sample, sample_chain
-    from diffadapter_agent.rft.model_policy import ModelPolicy
-    from diffadapter_agent.rft.policy import eps_fn
-    from diffadapter_agent.rft.rewards import PDMSReward
-    from diffadapter_agent.rft.run import split_data
+    from diffadapter_agent.training.rft.model_policy import ModelPolicy
+    from diffadapter_agent.training.rft.policy import eps_fn
+    from diffadapter_agent.training.rft.rewards import PDMSReward
+    from diffadapter_agent.training.rft.run import split_data
 
     agent = DiffAdapterAgent(checkpoint_path=str(checkpoint))
     agent.initialize()
@@ -256,14 +256,14 @@ def sampler_table(checkpoint: Path, data_root: Path, exp_root: Path, chains, tra
 
 
 def run_rft(args, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path) -> tuple[Path, dict]:
-    from diffadapter_agent.rft.grpo import GRPOConfig
-    from diffadapter_agent.rft.losses import AnchorConfig
-    from diffadapter_agent.rft.rewards import RewardConfig, parse_weights
-    from diffadapter_agent.rft.run import RunConfig
-    from diffadapter_agent.rft.run import run_rft as run
+    from diffadapter_agent.training.rft.grpo import GRPOConfig
+    from diffadapter_agent.training.rft.losses import AnchorConfig
+    from diffadapter_agent.training.rft.rewards import RewardConfig, parse_weights
+    from diffadapter_agent.training.rft.run import RunConfig
+    from diffadapter_agent.training.rft.run import run_rft as run
 
     ep, ttc, c = parse_weights(args.reward_weights)
-    from diffadapter_agent.rft.trainer import RFTConfig
+    from diffadapter_agent.training.rft.trainer import RFTConfig
 
     cfg = RunConfig(sft_checkpoint=str(sft), split=args.rft_split, out=str(out), data_root=str(data_root),
                     exp_root=str(exp_root), progress=False,
@@ -327,12 +327,12 @@ def overfit(args, sft: Path, data_root: Path, exp_root: Path, out: Path) -> dict
     from navsim_bridge.paths import resolve_paths
 
     from diffadapter_agent.agent import DiffAdapterAgent
-    from diffadapter_agent.rft.grpo import GRPOConfig
-    from diffadapter_agent.rft.losses import AnchorConfig
-    from diffadapter_agent.rft.model_policy import ModelPolicy
-    from diffadapter_agent.rft.rewards import PDMSReward, RewardConfig, parse_weights
-    from diffadapter_agent.rft.run import AgentCheckpointer, split_data
-    from diffadapter_agent.rft.trainer import RFTConfig, RFTTrainer
+    from diffadapter_agent.training.rft.grpo import GRPOConfig
+    from diffadapter_agent.training.rft.losses import AnchorConfig
+    from diffadapter_agent.training.rft.model_policy import ModelPolicy
+    from diffadapter_agent.training.rft.rewards import PDMSReward, RewardConfig, parse_weights
+    from diffadapter_agent.training.rft.run import AgentCheckpointer, split_data
+    from diffadapter_agent.training.rft.trainer import RFTConfig, RFTTrainer
 
     agent = DiffAdapterAgent(checkpoint_path=str(sft))
     agent.initialize()

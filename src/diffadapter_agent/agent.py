@@ -42,11 +42,11 @@ import torch
 
 from .checkpoint import (Checkpoint, CheckpointError, check_state_dict, load_checkpoint, save_checkpoint)
 from .config import DiffAdapterConfig
-from .distributed import check_device
+from .training.distributed import check_device
 from .diffusion import NoiseSchedule, NoiseScheduleConfig, PoseNormalizer, SamplerConfig, denoising_loss, sample
 from .navsim_compat import (NUM_POSES, AbstractAgent, AbstractFeatureBuilder, AbstractTargetBuilder, SensorConfig,
                             Trajectory, current_frame_sensor_config, init_abstract_agent, make_trajectory)
-from .optim import OptimConfig, build_optimizer, build_scheduler
+from .training.optim import OptimConfig, build_optimizer, build_scheduler
 
 CHECKPOINT_KIND = "diffadapter"
 TINY = "tiny"
@@ -178,7 +178,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def get_training_callbacks(self) -> list:
         try:
-            from .lightning_export import ExportCheckpointCallback
+            from .training.lightning_export import ExportCheckpointCallback
         except ImportError:  # no pytorch_lightning: nothing to register
             return []
         return [ExportCheckpointCallback(self)]

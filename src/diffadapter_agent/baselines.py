@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
-from .distributed import check_device
+from .training.distributed import check_device
 from .navsim_compat import (
     NUM_POSES,
     POSE_INTERVAL_S,

@@ -123,7 +123,7 @@ def agent_settings(cfg: DemoConfig, interface: str = "inside") -> dict:
 
 
 def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside") -> Path:
-    from .train import TrainConfig, train
+    from .training.sft import TrainConfig, train
 
     result = train(TrainConfig(
         split="navtrain", data_root=str(data_root), exp_root=str(run_dir.parent.parent), out=str(run_dir),

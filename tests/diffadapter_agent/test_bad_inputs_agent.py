@@ -16,9 +16,9 @@ torch = pytest.importorskip("torch")
 
 from diffadapter_agent.baselines import EgoStatusMLPAgent  # noqa: E402
 from diffadapter_agent.demo import main as demo_main  # noqa: E402
-from diffadapter_agent.distributed import check_device  # noqa: E402
-from diffadapter_agent.rft_cli import main as rft_main  # noqa: E402
-from diffadapter_agent.train_cli import main as train_main  # noqa: E402
+from diffadapter_agent.training.distributed import check_device  # noqa: E402
+from diffadapter_agent.training.rft_cli import main as rft_main  # noqa: E402
+from diffadapter_agent.training.sft_cli import main as train_main  # noqa: E402
 
 
 def _error(capsys, main, prog: str, args) -> str:

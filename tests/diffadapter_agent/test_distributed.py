@@ -6,7 +6,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from diffadapter_agent.distributed import DistInfo, average_gradients
+from diffadapter_agent.training.distributed import DistInfo, average_gradients
 
 
 def _rank(rank: int, port: int) -> None:

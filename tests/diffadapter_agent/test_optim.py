@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from diffadapter_agent.optim import OptimConfig, build_optimizer, build_scheduler, lr_at
+from diffadapter_agent.training.optim import OptimConfig, build_optimizer, build_scheduler, lr_at
 
 
 def test_warmup_then_cosine_to_the_floor():

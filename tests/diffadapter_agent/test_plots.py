@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from diffadapter_agent.plots import plot_curves, plot_layerwise_heatmap
+from diffadapter_agent.analysis.plots import plot_curves, plot_layerwise_heatmap
 
 
 def test_heatmap_png_written(tmp_path):
@@ -49,7 +49,7 @@ def test_collect_diagnostics_from_the_tiny_model(tmp_path):
     from diffadapter_agent.config import DiffAdapterConfig
     from diffadapter_agent.diffusion import NoiseSchedule, SamplerConfig, sample
     from diffadapter_agent.model import DiffAdapterVLA
-    from diffadapter_agent.plots import collect_layerwise_diagnostics
+    from diffadapter_agent.analysis.plots import collect_layerwise_diagnostics
 
     vlm, processor = build_tiny_backbone()
     backbone = QwenVLBackbone(vlm, processor)

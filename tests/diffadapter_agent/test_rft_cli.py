@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from diffadapter_agent.rft_cli import build_parser, config_from_args, main
+from diffadapter_agent.training.rft_cli import build_parser, config_from_args, main
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
 """DiffGRPO core on a toy policy: chain log-probs, advantages, zero-variance groups, gradient paths, reference.
 
-The toy policy is a tiny MLP epsilon-network over a per-scene condition vector; a frozen linear "backbone" and a
-trainable "history encoder" build the condition cache, so the cache has a frozen and a trainable part like the
-real model's.
+The toy policy (rft_fixtures.py) is a tiny MLP epsilon-network over a per-scene condition vector; a frozen linear
+"backbone" and a trainable "history encoder" build the condition cache, so the cache has a frozen and a trainable
+part like the real model's.
 """
 
 from __future__ import annotations
@@ -13,44 +13,22 @@ import numpy as np
 import pytest
 import torch
 from scipy.stats import norm
-from torch import nn
 
 from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig, chain_log_prob, sample_chain
 from diffadapter_agent.diffusion.schedule import NoiseSchedule
-from diffadapter_agent.rft.grpo import (GRPOConfig, group_advantages, pg_denominator_groups,
+from diffadapter_agent.training.rft.grpo import (GRPOConfig, group_advantages, pg_denominator_groups,
                                         policy_gradient_loss, step_weights)
-from diffadapter_agent.rft.losses import (AnchorConfig, LogProbConfig, eps_mse_regularizer, k3_kl_regularizer,
+from diffadapter_agent.training.rft.losses import (AnchorConfig, LogProbConfig, eps_mse_regularizer, k3_kl_regularizer,
                                           teacher_chain_bc_loss)
-from diffadapter_agent.rft.policy import FrozenReference, eps_fn, trainable_named_parameters
+from diffadapter_agent.training.rft.policy import FrozenReference, eps_fn, trainable_named_parameters
+from rft_fixtures import C, T, ToyPolicy
 
-T, C, D_COND = 8, 3, 6
+D_COND = 6
 
 
-class ToyPolicy:
-    """eps(x, s | cond) = MLP([x.flatten(), history(backbone(cond)), sin/cos(s)]); float64."""
-
-    trajectory_shape = (T, C)
-
-    def __init__(self, seed: int = 0) -> None:
-        torch.manual_seed(seed)
-        self.module = nn.ModuleDict({
-            "backbone": nn.Linear(D_COND, 8),
-            "history": nn.Linear(8, 8),
-            "net": nn.Sequential(nn.Linear(T * C + 8 + 2, 32), nn.Tanh(), nn.Linear(32, T * C)),
-        }).double()
-        for p in self.module["backbone"].parameters():
-            p.requires_grad_(False)
-
-    def encode(self, features: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            frozen = self.module["backbone"](features)  # (8,)
-        return self.module["history"](frozen)  # (8,), trainable part keeps its graph
-
-    def predict_eps(self, cache: torch.Tensor, x_s: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        n = x_s.shape[0]
-        phase = s.to(x_s.dtype)[:, None] / 100.0
-        inp = torch.cat([x_s.reshape(n, -1), cache.expand(n, -1), torch.sin(phase), torch.cos(phase)], dim=1)
-        return self.module["net"](inp).reshape(n, T, C)
+def toy_policy(seed: int = 0) -> ToyPolicy:
+    """The shared toy policy in float64, with sin/cos time features, over a condition of length D_COND."""
+    return ToyPolicy(seed, cond_dim=D_COND, dtype=torch.float64, time_features="sincos")
 
 
 def _independent_mean(policy, cache, x, t, a, a_next, eta=1.0, clip=1.0):
@@ -66,7 +44,7 @@ def _independent_mean(policy, cache, x, t, a, a_next, eta=1.0, clip=1.0):
 
 @pytest.fixture(scope="module")
 def setup():
-    policy = ToyPolicy()
+    policy = toy_policy()
     schedule = NoiseSchedule()
     cfg = StochasticSamplerConfig()
     cond = torch.randn(D_COND, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
@@ -242,7 +220,7 @@ def test_ppo_clip_first_update_equals_reinforce(setup):
 
 
 def test_frozen_reference_is_outside_the_state_dict_and_stays_fixed():
-    policy = ToyPolicy(seed=3)
+    policy = toy_policy(seed=3)
     ref = FrozenReference(policy)
     # the state_dict holds exactly the module's own parameters: no copy of the reference was registered
     assert set(policy.module.state_dict()) == set(dict(policy.module.named_parameters()))

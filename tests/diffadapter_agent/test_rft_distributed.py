@@ -7,7 +7,7 @@ worker records the chains it drew per (step, token), its final trainable weights
 
 The single-process replay then runs the same 3 steps with ``scenes_per_step`` doubled, fed the chains the two
 ranks drew (the rollout noise of a 2-rank run cannot be that of one process: rank 1 draws from its own seed),
-and must reach the same weights, step records and evaluations. Toy policy and reward: test_rft_trainer.py.
+and must reach the same weights, step records and evaluations. Toy policy and reward: rft_fixtures.py.
 
 Layout of WORKDIR: ``rank0/`` and ``rank1/`` are the two ranks' run directories, deliberately separate so that
 "only rank 0 writes" can be checked; before the resume launch the test copies rank 0's checkpoints into
@@ -33,17 +33,12 @@ import pytest
 import torch
 from torch import nn
 
-HERE = Path(__file__).resolve().parent
-if str(HERE) not in sys.path:  # the worker runs as a script; pytest's rootdir insertion does the same
-    sys.path.insert(0, str(HERE))
-
-from test_rft_trainer import FEATURES, TOKENS, ToyPolicy, ToyReward  # noqa: E402
-
-from diffadapter_agent.diffusion.schedule import NoiseSchedule  # noqa: E402
-from diffadapter_agent.distributed import DistInfo, init_distributed, shutdown  # noqa: E402
-from diffadapter_agent.rft.grpo import GRPOConfig  # noqa: E402
-from diffadapter_agent.rft.history import RunLog  # noqa: E402
-from diffadapter_agent.rft.trainer import CheckpointSpec, ModuleCheckpointer, RFTConfig, RFTTrainer  # noqa: E402
+from diffadapter_agent.diffusion.schedule import NoiseSchedule
+from diffadapter_agent.training.distributed import DistInfo, init_distributed, shutdown
+from diffadapter_agent.training.rft.grpo import GRPOConfig
+from diffadapter_agent.training.rft.history import RFTLog
+from diffadapter_agent.training.rft.trainer import CheckpointSpec, ModuleCheckpointer, RFTConfig, RFTTrainer
+from rft_fixtures import FEATURES, TOKENS, ToyPolicy, ToyReward  # the worker script finds it beside itself
 
 WORLD = 2
 SCENES_PER_RANK = 2
@@ -187,8 +182,8 @@ def test_two_gloo_ranks_equal_one_process_over_the_union_of_their_rollouts(tmp_p
     w_single, w_dist = _trainable(policy), runs[("resume", 0)]["weights"]
     for name in w_single:
         torch.testing.assert_close(w_dist[name], w_single[name], rtol=1e-6, atol=1e-6, msg=name)
-    steps_d, evals_d = RunLog(tmp_path / "rank0").read()
-    steps_s, evals_s = RunLog(tmp_path / "single").read()
+    steps_d, evals_d = RFTLog(tmp_path / "rank0").read()
+    steps_s, evals_s = RFTLog(tmp_path / "single").read()
     assert [r.step for r in steps_d] == [1, 2, 3]
     for d, s in zip(steps_d, steps_s, strict=True):
         for field, value in asdict(s).items():
@@ -219,14 +214,14 @@ def test_diffadapter_rft_under_two_ranks_on_the_tiny_world(tmp_path):
     sft = agent.save_checkpoint(tmp_path / "sft")
     out = tmp_path / "rft"
     outputs = _launch(tmp_path, "cli", [
-        sys.executable, "-m", "diffadapter_agent.rft_cli", "--sft-checkpoint", str(sft), "--data-root",
+        sys.executable, "-m", "diffadapter_agent.training.rft_cli", "--sft-checkpoint", str(sft), "--data-root",
         str(tmp_path / "world"), "--exp-root", str(tmp_path / "exp"), "--out", str(out), "--scenes-per-step", "1",
         "--group-size", "3", "--epochs", "1", "--lr", "1e-3", "--eval-split", "navtest", "--threads", "1",
         "--no-progress"])
     assert "diffadapter-rft: 1 steps" in outputs[0] and "diffadapter-rft:" not in outputs[1]  # rank 0 reports
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["ranks"], summary["global_scenes_per_step"]) == (2, 2)
-    steps, evals = RunLog(out).read()
+    steps, evals = RFTLog(out).read()
     assert [r.step for r in steps] == [1] and [e.step for e in evals] == [0, 1]
     assert all(e.scenes == 2 for e in evals)  # this world's navtest: 2 scenes, one per rank, gathered on rank 0
     assert (out / "rft_curves.png").exists() and (out / "checkpoints" / "LATEST").read_text().strip() == \

@@ -10,8 +10,8 @@ from diffadapter_agent.backbone import QwenVLBackbone, build_features
 from diffadapter_agent.backbone.tiny import build_tiny_backbone, random_planning_samples
 from diffadapter_agent.config import DiffAdapterConfig
 from diffadapter_agent.model import DiffAdapterVLA
-from diffadapter_agent.rft.model_policy import ModelPolicy
-from diffadapter_agent.rft.policy import FrozenReference
+from diffadapter_agent.training.rft.model_policy import ModelPolicy
+from diffadapter_agent.training.rft.policy import FrozenReference
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import pdms
-from diffadapter_agent.rft.rewards import PDMSReward, RewardConfig, parse_weights
+from diffadapter_agent.training.rft.rewards import PDMSReward, RewardConfig, parse_weights
 
 GOLDEN = Path(__file__).resolve().parents[3] / "shared" / "golden" / "pdms-v1.1" / "scenarios.jsonl.gz"  # ../shared
 

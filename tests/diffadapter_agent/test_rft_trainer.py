@@ -1,4 +1,5 @@
-"""The RFT loop on a toy policy and a toy reward: what changes, what is written, exact resumption, learning."""
+"""The RFT loop on a toy policy and a toy reward (rft_fixtures.py): what changes, what is written, exact resumption,
+learning."""
 
 from __future__ import annotations
 
@@ -8,58 +9,14 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
-from torch import nn
 
 from diffadapter_agent.diffusion.schedule import NoiseSchedule
-from diffadapter_agent.rft.grpo import GRPOConfig
-from diffadapter_agent.rft.history import RunLog
-from diffadapter_agent.rft.policy import FrozenReference
-from diffadapter_agent.rft.rewards import GroupScores
-from diffadapter_agent.rft.trainer import CheckpointSpec, ModuleCheckpointer, RFTConfig, RFTTrainer
-
-T, C, D_COND = 8, 3, 4
-TOKENS = [f"tok{i}" for i in range(6)]
-
-
-class ToyPolicy:
-    trajectory_shape = (T, C)
-
-    def __init__(self, seed: int = 0) -> None:
-        torch.manual_seed(seed)
-        self.module = nn.ModuleDict({
-            "backbone": nn.Linear(D_COND, 8),
-            "history": nn.Linear(8, 8),
-            "net": nn.Sequential(nn.Linear(T * C + 8 + 1, 32), nn.Tanh(), nn.Linear(32, T * C)),
-        })
-        for p in self.module["backbone"].parameters():
-            p.requires_grad_(False)
-
-    def encode(self, features):
-        with torch.no_grad():
-            frozen = self.module["backbone"](features)
-        return self.module["history"](frozen)
-
-    def predict_eps(self, cache, x_s, s):
-        n = x_s.shape[0]
-        inp = torch.cat([x_s.reshape(n, -1), cache.expand(n, -1), s.float()[:, None] / 100.0], dim=1)
-        return self.module["net"](inp).reshape(n, T, C)
-
-
-class ToyReward:
-    """reward = exp(-mean squared distance of the final poses to a per-token target); sub-scores mimic PDMS."""
-
-    def __init__(self) -> None:
-        self.targets = {tok: np.full((T, C), 0.3 * (i % 3 - 1)) for i, tok in enumerate(TOKENS)}
-
-    def __call__(self, tokens, trajectories):
-        d = np.stack([((trajectories[i] - self.targets[t]) ** 2).mean(axis=(-1, -2)) for i, t in enumerate(tokens)])
-        r = np.exp(-4.0 * d)
-        ones = np.ones_like(r)
-        return GroupScores(reward=r, score=r, nc=ones, dac=ones, ep=r, ttc=ones, comfort=ones)
-
-
-FEATURES = {tok: torch.randn(D_COND, generator=torch.Generator().manual_seed(i)) for i, tok in enumerate(TOKENS)}
-
+from diffadapter_agent.training.rft.grpo import GRPOConfig
+from diffadapter_agent.training.rft.history import RFTLog
+from diffadapter_agent.training.rft.policy import FrozenReference
+from diffadapter_agent.training.rft.rewards import GroupScores
+from diffadapter_agent.training.rft.trainer import CheckpointSpec, ModuleCheckpointer, RFTConfig, RFTTrainer
+from rft_fixtures import FEATURES, TOKENS, C, T, ToyPolicy, ToyReward
 
 def _trainer(tmp_path, policy, **cfg):
     config = RFTConfig(epochs=cfg.pop("epochs", 2), scenes_per_step=cfg.pop("scenes_per_step", 3),
@@ -99,7 +56,7 @@ def test_short_run_changes_only_trainable_weights_and_writes_artifacts(tmp_path)
     assert set(stored) == {n for n, p in policy.module.named_parameters() if p.requires_grad}
     header = json.loads((ckpt / "config.json").read_text())
     assert header["kind"] == "toy" and header["meta"]["rft"]["step"] == 3
-    steps, evals = RunLog(tmp_path).read()
+    steps, evals = RFTLog(tmp_path).read()
     assert len(steps) == 3 and [e.step for e in evals] == [0, 2, 3]  # start, end of epoch 0, end of run
     assert (tmp_path / "rft_curves.png").stat().st_size > 10_000
 
@@ -123,7 +80,7 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     for (name, a), b in zip(full.module.named_parameters(), resumed_policy.module.parameters()):
         if a.requires_grad:
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=name)
-    steps, _ = RunLog(tmp_path / "part").read()
+    steps, _ = RFTLog(tmp_path / "part").read()
     assert [r.step for r in steps] == [1, 2, 3]
 
 
@@ -164,7 +121,7 @@ def _toy_sft(policy: ToyPolicy, shift: float, steps: int = 200) -> None:
 
 def test_rft_raises_the_toy_reward(tmp_path):
     """From a biased toy SFT policy, 20 steps of pure policy gradient raise the deterministic-sampling reward."""
-    from diffadapter_agent.rft.losses import AnchorConfig
+    from diffadapter_agent.training.rft.losses import AnchorConfig
 
     policy = ToyPolicy()
     _toy_sft(policy, shift=0.3)
@@ -211,7 +168,7 @@ def test_kept_condition_caches_change_nothing_but_the_cost(tmp_path):
 
 
 def test_moving_average_is_a_trailing_mean():
-    from diffadapter_agent.rft.history import moving_average
+    from diffadapter_agent.training.rft.history import moving_average
 
     assert moving_average([1.0, 3.0, 5.0, 7.0], 2) == [1.0, 2.0, 4.0, 6.0]
     assert moving_average([2.0, 4.0], 1) == [2.0, 4.0]

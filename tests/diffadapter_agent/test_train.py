@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from diffadapter_agent.checkpoint import load_checkpoint, write_latest
-from diffadapter_agent.train import TrainConfig, hold_out_logs, schedule_length, train, DistInfo
+from diffadapter_agent.training.sft import TrainConfig, hold_out_logs, schedule_length, train, DistInfo
 from diffadapter_agent.features import CacheEntry
-from diffadapter_agent.train_cli import main as train_main
+from diffadapter_agent.training.sft_cli import main as train_main
 
 
 @pytest.fixture(scope="session")
@@ -107,7 +107,7 @@ def _moved_share(trainable_dtype, steps=3):
     """Share of trainable entries that change in `steps` SFT optimizer steps at lr 1e-5 over a bf16 backbone."""
     from diffadapter_agent.agent import DiffAdapterAgent
     from diffadapter_agent.diffusion import fit_pose_normalizer
-    from diffadapter_agent.optim import OptimConfig, build_optimizer
+    from diffadapter_agent.training.optim import OptimConfig, build_optimizer
 
     torch.manual_seed(0)
     agent = DiffAdapterAgent(backbone_dtype="bfloat16", model={"trainable_dtype": trainable_dtype})

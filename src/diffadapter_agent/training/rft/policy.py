@@ -2,7 +2,7 @@
 
 The loop needs two things from a denoiser: encode one scene's condition once, and predict epsilon for any number
 of chain states of that scene against the encoded condition. :class:`ScenePolicy` is that contract; the
-DiffAdapterVLA model satisfies it through :class:`diffadapter_agent.rft.model_policy.ModelPolicy`, the tests
+DiffAdapterVLA model satisfies it through :class:`diffadapter_agent.training.rft.model_policy.ModelPolicy`, the tests
 through a tiny MLP.
 
 **The reference lives outside the trainable state_dict.** :class:`FrozenReference` holds a detached copy of the

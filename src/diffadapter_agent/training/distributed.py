@@ -1,4 +1,5 @@
-"""The few collective operations SFT and RFT need under ``torchrun`` (one process: every helper is a no-op).
+"""Device resolution and the few collective operations SFT and RFT need under ``torchrun`` (one process: every
+collective is a no-op).
 
 Both training loops keep the full model on every rank and never wrap it in ``DistributedDataParallel``: the
 model's two-stage forward (a frozen condition pass, then the trajectory tokens) and RFT's one-scene-at-a-time
@@ -84,13 +85,18 @@ def check_device(name: str | torch.device) -> torch.device:
     return device
 
 
-def resolve_device(name: str, info: DistInfo) -> torch.device:
-    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is available, else ``cpu``; any other name checked and as given."""
-    if name != "auto":
-        return check_device(name)
-    if torch.cuda.is_available():
-        return torch.device(f"cuda:{info.local_rank}")
-    return torch.device("cpu")
+def resolve_device(name: str, info: DistInfo = DistInfo()) -> torch.device:
+    """The device of this process for a ``--device`` value (SFT, RFT and every other torchrun-aware entry point).
+
+    * ``auto``: ``cuda:LOCAL_RANK`` when CUDA is available (``cuda:0`` for one process), else ``cpu``;
+    * ``cuda`` under torchrun (world size > 1): ``cuda:LOCAL_RANK``, so that the ranks never share GPU 0;
+    * anything else as given, checked by :func:`check_device` (a clear ValueError for a device that is not here).
+    """
+    if name == "auto":
+        return torch.device(f"cuda:{info.local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    if name == "cuda" and info.world_size > 1:
+        return check_device(f"cuda:{info.local_rank}")
+    return check_device(name)
 
 
 def barrier(info: DistInfo) -> None:

@@ -23,7 +23,6 @@ sees (resume).
 from __future__ import annotations
 
 import json
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -31,7 +30,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..distributed import DistInfo, barrier, init_distributed, resolve_device, shutdown
+from navsim_bridge.paths import resolve_paths
+from navsim_bridge.scenes import load_split
+
+from ...agent import DiffAdapterAgent
+from ..data import feature_cache, feature_entries, scoring_scenes
+from ..distributed import DistInfo, init_distributed, resolve_device, shutdown
 from .model_policy import ModelPolicy
 from .policy import FrozenReference
 from .rewards import PDMSReward, RewardConfig
@@ -54,7 +58,7 @@ class RunConfig:
     eval_scoring_cache: str | None = None  # default <exp_root or .>/metric_cache/<eval_split>
     max_scenes: int | None = None  # use only the first N scenes of the split
     eval_scenes: int | None = None  # evaluate only the first N scenes of eval_split
-    device: str = "auto"  # "auto" = cuda if available, else cpu
+    device: str = "auto"  # "auto" = cuda:LOCAL_RANK if available, else cpu (distributed.resolve_device)
     cache_workers: int = 1  # processes for building missing scoring caches
     resume: bool = True  # continue from <out>/checkpoints/LATEST when it exists
     progress: bool | None = None  # tqdm bars (None = when stderr is a terminal)
@@ -87,57 +91,6 @@ class AgentCheckpointer:
         self.agent.load_weights(path)
 
 
-class ScoringScenes:
-    """token -> ``pdms.Scene`` from a scoring-cache directory; keeps the raw cache files of recent logs.
-
-    A cache file holds a whole log; the training order is shuffled, so without the log LRU nearly every new
-    token would re-read and decompress its log's file. (Decoded scenes are kept by the reward's own LRU.)
-    """
-
-    def __init__(self, cache_dir: Path, log_of: Mapping[str, str], log_capacity: int = 64) -> None:
-        self.cache_dir = cache_dir
-        self.log_of = dict(log_of)
-        self.log_capacity = log_capacity
-        self._logs: OrderedDict[str, Mapping[str, Any]] = OrderedDict()  # log -> token -> cached scenario
-
-    def available(self) -> set[str]:
-        have: set[str] = set()
-        for log_name in sorted(set(self.log_of.values())):
-            have |= set(self._log(log_name))
-        return have & set(self.log_of)
-
-    def _log(self, log_name: str) -> Mapping[str, Any]:
-        from navsim_bridge.cache import store
-
-        if log_name in self._logs:
-            self._logs.move_to_end(log_name)
-        else:
-            self._logs[log_name] = store.cached_tokens(self.cache_dir, log_name)
-            while len(self._logs) > self.log_capacity:
-                self._logs.popitem(last=False)
-        return self._logs[log_name]
-
-    def __call__(self, token: str) -> Any:
-        from navsim_bridge.evaluate import scoring_scene_from_cache
-
-        log_name = self.log_of.get(token)
-        if log_name is None:
-            raise ValueError(f"token {token} is not part of this run's split")
-        cached = self._log(log_name)
-        if token not in cached:
-            raise ValueError(f"token {token} has no scoring cache in {self.cache_dir} (log {log_name})")
-        return scoring_scene_from_cache(cached, token, self.cache_dir)
-
-
-def _resolve_device(name: str, info: DistInfo = DistInfo()) -> str:
-    """``auto``: cuda(:LOCAL_RANK) when available, else cpu; a bare ``cuda`` under torchrun: cuda:LOCAL_RANK."""
-    if name == "cuda" and info.world_size > 1:
-        return f"cuda:{info.local_rank}"
-    if name == "auto" and info.world_size <= 1:
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return str(resolve_device(name, info))
-
-
 def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | None, scoring_root: Path | None,
                 max_scenes: int | None, workers: int, progress: bool | None, out: Path,
                 dist: DistInfo = DistInfo()):
@@ -146,40 +99,14 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     Collective under torchrun (``dist``): the ranks share the missing features, rank 0 builds missing scoring
     caches, and every rank returns the same tokens.
     """
-    from navsim_bridge.evaluate import build_caches, missing_caches
-    from navsim_bridge.scenes import load_split
-
-    from ..features import FeatureCache, build_feature_cache
-
     split = load_split(split_name, paths.data_root, paths.devkit_root)
-    base = paths.exp_root if paths.exp_root is not None else out
-    fcache = FeatureCache(feature_root or base / "feature_cache" / split.name, agent.feature_fingerprint(),
-                          agent.feature_info())
-    cams, frames = agent.camera_request()
-    main = dist.is_main
-    progress = progress if main else False
-    if dist.world_size > 1:  # every rank builds its share of the missing features, then all list them
-        build_feature_cache(fcache, split, paths, agent.build_features, cams, frames, max_scenes=max_scenes,
-                            progress=progress, shard=(dist.rank, dist.world_size))
-        barrier(dist)
-    entries, failures = build_feature_cache(fcache, split, paths, agent.build_features, cams, frames,
-                                            max_scenes=max_scenes, progress=progress)
-    if failures and main:
-        print(f"feature cache: {len(failures)} scene(s) of {split.name} failed, e.g. {failures[0][0]}: "
-              f"{failures[0][1]}")
-    cache_dir = scoring_root or paths.default_cache_dir(split.name)
-    per_log: dict[str, list[str]] = {}
-    for e in entries:
-        per_log.setdefault(e.log_name, []).append(e.token)
-    if main:  # one cache file per log: rank 0 builds them all (with `workers` processes), the others wait
-        missing = missing_caches(cache_dir, per_log)
-        if missing:
-            build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
-    barrier(dist)
-    scenes = ScoringScenes(cache_dir, {e.token: e.log_name for e in entries})
+    fcache = feature_cache(agent, split, paths, feature_root, out)
+    entries = feature_entries(fcache, agent, split, paths, max_scenes, progress, dist)
+    scenes = scoring_scenes(entries, paths, split, scoring_root or paths.default_cache_dir(split.name),
+                            workers=workers, progress=progress, dist=dist)
     have = scenes.available()
     kept = [e for e in entries if e.token in have]
-    if len(kept) < len(entries) and main:
+    if len(kept) < len(entries) and dist.is_main:
         print(f"scoring cache: {len(entries) - len(kept)} scene(s) of {split.name} have no scoring cache "
               f"and are left out")
     if not kept:
@@ -203,16 +130,12 @@ def run_rft(cfg: RunConfig) -> RunResult:
 
 
 def _run(cfg: RunConfig, info: DistInfo) -> RunResult:
-    from navsim_bridge.paths import resolve_paths
-
-    from ..agent import DiffAdapterAgent
-
     out = Path(cfg.out)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "rft_config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str) + "\n")
     torch.manual_seed(cfg.rft.seed)
-    agent = DiffAdapterAgent(checkpoint_path=cfg.sft_checkpoint, device=_resolve_device(cfg.device, info))
+    agent = DiffAdapterAgent(checkpoint_path=cfg.sft_checkpoint, device=str(resolve_device(cfg.device, info)))
     agent.initialize()  # SFT weights + normalisation; the reference is taken from these weights below
     paths = resolve_paths(cfg.data_root, cfg.maps_root, cfg.exp_root)
     tokens, features, scenes = split_data(

@@ -1,6 +1,6 @@
 """`diffadapter-rft`: DiffGRPO reinforcement fine-tuning of an SFT checkpoint with PDMS rewards.
 
-Thin wrapper over :func:`diffadapter_agent.rft.run.run_rft`; every option maps to one field of ``RunConfig``,
+Thin wrapper over :func:`diffadapter_agent.training.rft.run.run_rft`; every option maps to one field of ``RunConfig``,
 ``RFTConfig``, ``GRPOConfig``, ``AnchorConfig`` or ``RewardConfig`` (docs/diffgrpo.md).
 """
 
@@ -9,7 +9,17 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import Sequence
+
+import torch
+
+from ..diffusion.samplers import StochasticSamplerConfig
+from .rft.grpo import GRPOConfig
+from .rft.losses import AnchorConfig, LogProbConfig
+from .rft.rewards import RewardConfig, parse_weights
+from .rft.run import RunConfig, run_rft
+from .rft.trainer import RFTConfig
 
 EPILOG = """\
 examples:
@@ -20,7 +30,7 @@ examples:
   diffadapter-rft --sft-checkpoint runs/sft --split navtrain --reward-weights 10,5,2 --bc-weight 1.0
 
   # the paper's 8 GPUs: 8 scenes per step on each rank = global batch 64 (rank 0 writes --out)
-  torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.rft_cli --sft-checkpoint runs/sft \\
+  torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.training.rft_cli --sft-checkpoint runs/sft \\
       --split navtrain --scenes-per-step 8 --out runs/rft
 
 Outputs: <out>/checkpoints/step_*/ (agent checkpoints; pdms-eval --checkpoint loads them), rft_log.jsonl,
@@ -108,13 +118,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     """The ``RunConfig`` an argument namespace describes (raises ValueError on bad values)."""
-    from diffadapter_agent.diffusion.samplers import StochasticSamplerConfig
-    from diffadapter_agent.rft.grpo import GRPOConfig
-    from diffadapter_agent.rft.losses import AnchorConfig, LogProbConfig
-    from diffadapter_agent.rft.rewards import RewardConfig, parse_weights
-    from diffadapter_agent.rft.run import RunConfig
-    from diffadapter_agent.rft.trainer import RFTConfig
-
     ep, ttc, comfort = parse_weights(args.reward_weights)
     rft = RFTConfig(
         epochs=args.epochs, scenes_per_step=args.scenes_per_step, lr=args.lr, min_lr=args.min_lr,
@@ -145,14 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.threads is not None:
             if args.threads < 1:
                 raise ValueError(f"--threads must be >= 1, got {args.threads}")
-            import torch
-
             torch.set_num_threads(args.threads)
-        from diffadapter_agent.rft.run import run_rft
-
         if args.no_resume:
-            from pathlib import Path
-
             if (Path(cfg.out) / "checkpoints" / "LATEST").exists():
                 raise ValueError(f"{cfg.out} already holds an RFT run (checkpoints/LATEST) and --no-resume was "
                                  "given; choose another --out")

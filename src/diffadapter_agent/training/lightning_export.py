@@ -14,7 +14,7 @@ from typing import Any
 
 import pytorch_lightning as pl
 
-from .checkpoint import write_latest
+from ..checkpoint import write_latest
 
 EXPORT_DIR = "diffadapter_checkpoints"
 

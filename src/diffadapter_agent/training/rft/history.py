@@ -1,7 +1,8 @@
 """Per-step records of an RFT run: a JSON-lines log that survives resumption, and the curves as PNG.
 
-One :class:`StepRecord` per optimizer step. The log is append-only (``rft_log.jsonl`` in the run directory);
-on resume, records past the checkpoint's step are dropped so that a crashed run never shows a step twice.
+One :class:`StepRecord` per optimizer step, plus an :class:`EvalRecord` per evaluation, in ``rft_log.jsonl`` of
+the run directory: the training run log (:class:`~diffadapter_agent.training.runlog.RunLog`, shared with SFT), so
+on resume the records past the checkpoint's step are dropped and a crashed run never shows a step twice.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import math
 import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+
+from ..runlog import RunLog
 
 SUBSCORES = ("score", "nc", "dac", "ep", "ttc", "comfort")
 
@@ -73,51 +76,37 @@ class EvalRecord:
     comfort: float
 
 
-class RunLog:
-    """Append-only JSON-lines log of step and evaluation records in ``directory``."""
+LOG_FILE = "rft_log.jsonl"
 
-    def __init__(self, directory: str | os.PathLike) -> None:
-        self.path = Path(directory) / "rft_log.jsonl"
 
-    def append(self, record: StepRecord | EvalRecord) -> None:
-        kind = "step" if isinstance(record, StepRecord) else "eval"
-        payload = json.loads(record.to_json()) if isinstance(record, StepRecord) else asdict(record)
-        with self.path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"kind": kind, **payload}) + "\n")
+class RFTLog(RunLog):
+    """``rft_log.jsonl`` in ``directory``: the run log (:mod:`~diffadapter_agent.training.runlog`) with typed lines.
+
+    Every line carries ``kind``: ``"step"`` (a :class:`StepRecord`) or ``"eval"`` (an :class:`EvalRecord`).
+    """
+
+    def __init__(self, directory: str | os.PathLike, enabled: bool = True) -> None:
+        super().__init__(Path(directory) / LOG_FILE, enabled)
+
+    def append(self, record: StepRecord | EvalRecord) -> None:  # type: ignore[override]
+        if isinstance(record, StepRecord):
+            super().append({"kind": "step", **json.loads(record.to_json())})
+        else:
+            super().append({"kind": "eval", **asdict(record)})
 
     def read(self) -> tuple[list[StepRecord], list[EvalRecord]]:
+        """(step records, evaluation records), each in log order."""
         steps: list[StepRecord] = []
         evals: list[EvalRecord] = []
-        if not self.path.exists():
-            return steps, evals
-        for lineno, line in enumerate(self.path.read_text(encoding="utf-8").splitlines(), start=1):
-            if not line.strip():
-                continue
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{self.path}:{lineno}: not valid JSON ({exc.msg})") from None
+        for lineno, d in enumerate(self.records(), start=1):
             kind = d.pop("kind", None)
             if kind == "step":
                 steps.append(StepRecord.from_dict(d))
             elif kind == "eval":
                 evals.append(EvalRecord(**d))
             else:
-                raise ValueError(f"{self.path}:{lineno}: unknown record kind {kind!r}")
+                raise ValueError(f"{self.path}: record {lineno}: unknown record kind {kind!r}")
         return steps, evals
-
-    def truncate_after(self, step: int) -> None:
-        """Drop records past ``step`` (those of a run that crashed after its last checkpoint)."""
-        steps, evals = self.read()
-        keep_s = [r for r in steps if r.step <= step]
-        keep_e = [r for r in evals if r.step <= step]
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        with tmp.open("w", encoding="utf-8") as fh:
-            for r in keep_s:
-                fh.write(json.dumps({"kind": "step", **json.loads(r.to_json())}) + "\n")
-            for r in keep_e:
-                fh.write(json.dumps({"kind": "eval", **asdict(r)}) + "\n")
-        os.replace(tmp, self.path)
 
 
 def moving_average(values: list[float], window: int) -> list[float]:

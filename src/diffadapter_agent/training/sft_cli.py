@@ -7,7 +7,7 @@ Examples:
         --global-batch 16 --lr 1e-3 --warmup-steps 20 --val-every 100
 
     # Cosmos-Reason2-8B on NAVSIM navtrain, 8 GPUs, the paper's schedule (global batch 128, 80 epochs)
-    torchrun --nproc_per_node 8 -m diffadapter_agent.train_cli --split navtrain \\
+    torchrun --nproc_per_node 8 -m diffadapter_agent.training.sft_cli --split navtrain \\
         --data-root $OPENSCENE_DATA_ROOT --maps-root $NUPLAN_MAPS_ROOT --backbone /models/Cosmos-Reason2-8B \\
         --backbone-dtype bfloat16 --num-late-layers 12 --batch-size 16 --global-batch 128 --out runs/sft-8b
 
@@ -25,6 +25,11 @@ import json
 import os
 import sys
 from typing import Optional, Sequence
+
+from ..checkpoint import CheckpointError
+from ..config import DiffAdapterConfig
+from ..features import FeatureCacheError
+from .sft import TrainConfig, train, write_normalization
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,8 +112,6 @@ def _model_args(pairs: Sequence[str]) -> dict:
         except json.JSONDecodeError:
             out[key] = value
     if out:  # unknown fields fail here, before any data is read
-        from .config import DiffAdapterConfig
-
         try:
             DiffAdapterConfig.check_fields(out)
         except ValueError as err:
@@ -131,10 +134,6 @@ def agent_kwargs(args: argparse.Namespace) -> dict:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    from .checkpoint import CheckpointError
-    from .features import FeatureCacheError
-    from .train import TrainConfig, train, write_normalization
-
     try:
         if args.write_normalization:
             path = write_normalization(args.split, args.write_normalization, data_root=args.data_root,

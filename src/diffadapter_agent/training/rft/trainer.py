@@ -1,13 +1,13 @@
 """The DiffGRPO loop: rollouts, PDMS rewards, group-relative policy gradient, anchors, checkpoints, resume.
 
-One optimizer step over a minibatch of B scenes (shapes: glossary of :mod:`diffadapter_agent.rft.grpo`):
+One optimizer step over a minibatch of B scenes (shapes: glossary of :mod:`diffadapter_agent.training.rft.grpo`):
 
 1. **Sampling** (no grad). Per scene: encode the condition once; draw G stochastic chains on the sampling
    schedule (``config.sampler``: DDIM steps with eta = 1 and std floor 0.04, or the paper's x0 projection plus
    noise) against that one cache; encode the frozen reference's condition and draw
    its teacher chain for the BC anchor.
 2. **Scoring.** De-normalise the G final states of every scene and score each group with one batched
-   ``pdms.score`` call (:class:`~diffadapter_agent.rft.rewards.PDMSReward`).
+   ``pdms.score`` call (:class:`~diffadapter_agent.training.rft.rewards.PDMSReward`).
 3. **Advantages** per group; zero-variance groups contribute no policy gradient.
 4. **Backward**, one scene at a time (memory stays at one scene's graph): one grad-enabled log-prob pass over
    the G policy chains and the teacher chain *together*, against the same cache as step 1; the PG loss with
@@ -43,15 +43,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..checkpoint import CheckpointError, load_training_state, resolve_checkpoint, write_latest
-from ..diffusion.samplers import Chain, chain_log_prob, sample, sample_chain
-from ..diffusion.schedule import NoiseSchedule
+from ...checkpoint import CheckpointError, load_training_state, resolve_checkpoint, write_latest
+from ...diffusion.samplers import Chain, chain_log_prob, sample, sample_chain
+from ...diffusion.schedule import NoiseSchedule
 from ..distributed import (DistInfo, all_reduce_sum, barrier, broadcast_parameters, gather_objects, gather_rows,
                            sum_gradients)
-from ..optim import OptimConfig, lr_at
+from ..optim import OptimConfig, build_optimizer, lr_at
 from .config import Checkpointer, CheckpointSpec, ModuleCheckpointer, RFTConfig  # noqa: F401 (re-exported)
 from .grpo import group_advantages, pg_denominator_groups, policy_gradient_loss, step_weights
-from .history import SUBSCORES, EvalRecord, RunLog, StepRecord, plot_curves
+from .history import SUBSCORES, EvalRecord, RFTLog, StepRecord, plot_curves
 from .losses import clamp_hit_fraction, eps_mse_regularizer, k3_kl_regularizer, teacher_chain_bc_loss
 from .policy import FrozenReference, RecordingEpsFn, ScenePolicy, eps_fn
 
@@ -119,8 +119,6 @@ class RFTTrainer:
         self.params = [p for p in policy.module.parameters() if p.requires_grad]
         if not self.params:
             raise ValueError("the policy has no trainable parameters")
-        self.optimizer = torch.optim.AdamW(self.params, lr=config.lr, betas=config.betas,
-                                           weight_decay=config.weight_decay)
         self.global_scenes_per_step = config.scenes_per_step * self.dist.world_size
         self.steps_per_epoch = math.ceil(len(self.tokens) / self.global_scenes_per_step)
         total = config.epochs * self.steps_per_epoch
@@ -128,10 +126,11 @@ class RFTTrainer:
         self._optim_cfg = OptimConfig(lr=config.lr, min_lr=config.min_lr, warmup_steps=0,
                                       total_steps=max(self.total_steps, 1), weight_decay=config.weight_decay,
                                       betas=config.betas, grad_clip=config.grad_clip)
+        self.optimizer = build_optimizer(self.params, self._optim_cfg)  # AdamW, the lr set per step (lr_at)
         self.step = 0  # optimizer steps done
         if self.dist.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.log = RunLog(self.out_dir)  # appended to by rank 0 only
+        self.log = RFTLog(self.out_dir, enabled=self.dist.is_main)  # written by rank 0 only
         self._weights = step_weights(config.sampler.num_steps, config.grpo.gamma)
         self._frozen_caches: dict[str, Any] = {}  # token -> frozen condition cache (condition_cache_scenes)
 

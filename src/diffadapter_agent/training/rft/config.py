@@ -1,9 +1,9 @@
-"""Settings and checkpoint writers of a DiffGRPO run (used by :mod:`diffadapter_agent.rft.trainer`).
+"""Settings and checkpoint writers of a DiffGRPO run (used by :mod:`diffadapter_agent.training.rft.trainer`).
 
 ``RFTConfig`` holds every knob of the loop with the paper's defaults; a ``Checkpointer`` writes the trainable
 weights in the agent's checkpoint format (so ``pdms-eval --checkpoint`` loads an RFT run as it is) and reads them
 back strictly. ``ModuleCheckpointer`` serves any module (tests, toy policies); the agent's own checkpointer lives
-in :mod:`diffadapter_agent.rft.run`.
+in :mod:`diffadapter_agent.training.rft.run`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Any, Mapping, Protocol
 
 import torch
 
-from ..checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
-from ..diffusion.samplers import SamplerConfig, StochasticSamplerConfig
+from ...checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
+from ...diffusion.samplers import SamplerConfig, StochasticSamplerConfig
 from .grpo import GRPOConfig
 from .losses import AnchorConfig, LogProbConfig
 

@@ -1,6 +1,6 @@
 """The two anchors of DiffGRPO besides the policy gradient, and how transitions are scored.
 
-Shapes follow the glossary of :mod:`diffadapter_agent.rft.grpo` (b scenes, g chains, k transitions,
+Shapes follow the glossary of :mod:`diffadapter_agent.training.rft.grpo` (b scenes, g chains, k transitions,
 t poses, c channels).
 
 **Transition log-density.** A denoising transition is an isotropic Gaussian N(x_{k+1}; mu_theta(x_k), s_k^2)
@@ -39,7 +39,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ..diffusion.samplers import gaussian_log_density
+from ...diffusion.samplers import gaussian_log_density
 
 RegularizerForm = Literal["eps_mse", "k3"]
 Reduction = Literal["mean", "sum"]

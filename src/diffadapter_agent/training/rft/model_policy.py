@@ -1,4 +1,4 @@
-"""DiffAdapterVLA as an RFT :class:`~diffadapter_agent.rft.policy.ScenePolicy`.
+"""DiffAdapterVLA as an RFT :class:`~diffadapter_agent.training.rft.policy.ScenePolicy`.
 
 * ``encode`` is ``model.encode_condition`` on one scene's ``ConditionFeatures``: the frozen VLM runs once under
   ``no_grad`` and keeps every late layer's condition keys/values; the trainable history encoder's ``g_t`` keeps its
@@ -8,7 +8,7 @@
   the cached condition tensors across them through views -- no copies of condition tokens per sample.
 * ``rebind`` gives the frozen reference its condition without running the VLM again: the VLM part of a cache
   does not depend on trainable weights, so only ``g_t`` is recomputed (with the reference's history encoder, when
-  :class:`~diffadapter_agent.rft.policy.FrozenReference` calls it) and the adapter memory is dropped. The
+  :class:`~diffadapter_agent.training.rft.policy.FrozenReference` calls it) and the adapter memory is dropped. The
   trainer also uses it to keep the VLM part of each scene's cache across steps (``condition_cache_scenes``).
 * ``prepare_sampling`` adds the adapters' projected condition keys/values once per rollout (the weights do not
   change during it), so the 5 x (G + 1) sampling calls do not recompute them.
@@ -20,8 +20,8 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from ..backbone.prompt import ConditionFeatures
-from ..model import ConditionCache, DiffAdapterVLA
+from ...backbone.prompt import ConditionFeatures
+from ...model import ConditionCache, DiffAdapterVLA
 
 
 class ModelPolicy:

@@ -1,0 +1,120 @@
+"""Data preparation shared by SFT and RFT: a split's feature cache, its scoring scenes, the validation hold-out.
+
+* :func:`feature_cache` / :func:`feature_entries`: the agent's feature cache of a split (default
+  ``<exp_root or out>/feature_cache/<split>``), its missing entries built first -- under torchrun every rank builds
+  a disjoint share, all wait at a barrier, then every rank lists the same entries.
+* :class:`ScoringScenes` / :func:`scoring_scenes`: token -> ``pdms.Scene`` from the split's scoring caches
+  (default ``<exp_root or .>/metric_cache/<split>``); the missing caches are built first by rank 0 (one file per
+  log, so they are not split between ranks) while the others wait. SFT scores its validation PDMS with them,
+  RFT its rewards and evaluations.
+* :func:`hold_out_logs`: SFT's validation split when none is given (whole logs, never a log on both sides).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from navsim_bridge.cache import store as cache_store
+from navsim_bridge.evaluate import build_caches, missing_caches, scoring_scene_from_cache
+
+from ..features import CacheEntry, FeatureCache, build_feature_cache, entries_by_log
+from .distributed import DistInfo, barrier
+
+
+def feature_cache(agent: Any, split: Any, paths: Any, root: Optional[Path], out: Path) -> FeatureCache:
+    """The agent's feature cache of ``split``: ``root``, else ``<exp_root or out>/feature_cache/<split name>``."""
+    base = paths.exp_root if paths.exp_root is not None else out
+    return FeatureCache(root or base / "feature_cache" / split.name, agent.feature_fingerprint(),
+                        agent.feature_info())
+
+
+def feature_entries(cache: FeatureCache, agent: Any, split: Any, paths: Any, max_scenes: Optional[int],
+                    progress: Optional[bool], dist: DistInfo = DistInfo()) -> List[CacheEntry]:
+    """The cached entries of ``split`` (at most its first ``max_scenes``), building the missing ones first.
+
+    Collective under torchrun: every rank builds its share of the missing features, waits for the others, and
+    returns the same list. Scenes whose features could not be built are left out and reported (rank 0).
+    """
+    cams, frames = agent.camera_request()
+    progress = progress if dist.is_main else False
+    if dist.world_size > 1:  # every rank builds its share of the missing features, then all list them
+        build_feature_cache(cache, split, paths, agent.build_features, cams, frames, max_scenes=max_scenes,
+                            progress=progress, shard=(dist.rank, dist.world_size))
+        barrier(dist)
+    entries, failures = build_feature_cache(cache, split, paths, agent.build_features, cams, frames,
+                                            max_scenes=max_scenes, progress=progress)
+    if failures and dist.is_main:
+        print(f"feature cache: {len(failures)} scene(s) of {split.name} failed, e.g. {failures[0][0]}: "
+              f"{failures[0][1]}")
+    return entries
+
+
+class ScoringScenes:
+    """token -> ``pdms.Scene`` from a scoring-cache directory; keeps the raw cache files of recent logs.
+
+    A cache file holds a whole log; the training order is shuffled, so without the log LRU nearly every new
+    token would re-read and decompress its log's file. (Decoded scenes are kept by the reward's own LRU.)
+    """
+
+    def __init__(self, cache_dir: Path, log_of: Mapping[str, str], log_capacity: int = 64) -> None:
+        self.cache_dir = cache_dir
+        self.log_of = dict(log_of)
+        self.log_capacity = log_capacity
+        self._logs: OrderedDict[str, Mapping[str, Any]] = OrderedDict()  # log -> token -> cached scenario
+
+    def available(self) -> set[str]:
+        """The tokens of this reader that have a scoring cache."""
+        have: set[str] = set()
+        for log_name in sorted(set(self.log_of.values())):
+            have |= set(self._log(log_name))
+        return have & set(self.log_of)
+
+    def _log(self, log_name: str) -> Mapping[str, Any]:
+        if log_name in self._logs:
+            self._logs.move_to_end(log_name)
+        else:
+            self._logs[log_name] = cache_store.cached_tokens(self.cache_dir, log_name)
+            while len(self._logs) > self.log_capacity:
+                self._logs.popitem(last=False)
+        return self._logs[log_name]
+
+    def __call__(self, token: str) -> Any:
+        log_name = self.log_of.get(token)
+        if log_name is None:
+            raise ValueError(f"token {token} is not part of this run's split")
+        cached = self._log(log_name)
+        if token not in cached:
+            raise ValueError(f"token {token} has no scoring cache in {self.cache_dir} (log {log_name})")
+        return scoring_scene_from_cache(cached, token, self.cache_dir)
+
+
+def scoring_scenes(entries: Sequence[CacheEntry], paths: Any, split: Any, cache_dir: Path, workers: int = 1,
+                   progress: Optional[bool] = None, dist: DistInfo = DistInfo()) -> ScoringScenes:
+    """The scoring scenes of ``entries``, building their missing scoring caches in ``cache_dir`` first.
+
+    Collective under torchrun: rank 0 builds the missing caches (with ``workers`` processes) while the others
+    wait. Tokens whose cache could not be built are absent from :meth:`ScoringScenes.available`.
+    """
+    if dist.is_main:
+        per_log = {log: [e.token for e in group] for log, group in entries_by_log(entries).items()}
+        missing = missing_caches(cache_dir, per_log)
+        if missing:
+            build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
+    barrier(dist)
+    return ScoringScenes(cache_dir, {e.token: e.log_name for e in entries})
+
+
+def hold_out_logs(entries: Sequence[CacheEntry], fraction: float,
+                  seed: int) -> Tuple[List[CacheEntry], List[CacheEntry]]:
+    """Split entries by log (never a log on both sides): (train, val) with ~`fraction` of the logs in val."""
+    logs = sorted({e.log_name for e in entries})
+    if fraction <= 0 or len(logs) < 2:
+        return list(entries), []
+    rng = np.random.default_rng(seed)
+    n_val = max(1, int(round(fraction * len(logs))))
+    val_logs = set(rng.choice(logs, size=n_val, replace=False).tolist())
+    return [e for e in entries if e.log_name not in val_logs], [e for e in entries if e.log_name in val_logs]
