@@ -74,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default: 1e-4)")
     t.add_argument("--grad-clip", type=float, default=1.0, help="max gradient norm, <= 0 disables (default: 1.0)")
     t.add_argument("--seed", type=int, default=0, help="seed of the rollout noise and scene order (default: 0)")
-    t.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default: auto)")
+    t.add_argument("--device", default="auto",
+                   help="cpu, cuda, cuda:N or auto: cuda:LOCAL_RANK when CUDA is available (cuda:0 alone), else "
+                        "cpu; under torchrun a bare cuda is cuda:LOCAL_RANK too (default: auto)")
     t.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice; on a busy shared CPU "
                    "1 is often several times faster for the tiny model)")
     t.add_argument("--condition-cache-scenes", type=int, default=0,

@@ -88,7 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--pdms-scenes", type=int, default=64, help="validation scenes scored (default: %(default)s)")
     mon.add_argument("--save-every", type=int, default=500, help="steps between checkpoints (default: %(default)s)")
     mon.add_argument("--keep-last", type=int, default=3, help="checkpoints kept (default: %(default)s)")
-    mon.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default: %(default)s)")
+    mon.add_argument("--device", default="auto",
+                     help="cpu, cuda, cuda:N or auto: cuda:LOCAL_RANK when CUDA is available (cuda:0 alone), else "
+                          "cpu; under torchrun a bare cuda is cuda:LOCAL_RANK too (default: auto)")
     mon.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (default: %(default)s)")
     mon.add_argument("--memo-condition", action="store_true",
                      help="keep each scene's frozen VLM condition in memory after its first epoch, so later epochs "
