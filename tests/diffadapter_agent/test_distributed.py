@@ -1,4 +1,4 @@
-"""distributed.average_gradients (SFT under torchrun) on two real gloo ranks."""
+"""distributed.average_gradients (SFT under torchrun) on two real gloo ranks; the one --device rule of SFT and RFT."""
 import os
 import socket
 
@@ -29,3 +29,19 @@ def test_average_gradients_is_the_mean_over_ranks():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     mp.start_processes(_rank, args=(port,), nprocs=2, start_method="spawn")  # raises if a rank fails
+
+
+def test_resolve_device_is_one_rule_for_sft_and_rft(monkeypatch):
+    from diffadapter_agent.training.distributed import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto", DistInfo()) == torch.device("cpu")
+    assert resolve_device("auto", DistInfo(1, 2, 1)) == torch.device("cpu")
+    assert resolve_device("cpu", DistInfo(1, 2, 1)) == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_device("auto", DistInfo()) == torch.device("cuda:0")  # one process: an explicit index too
+    assert resolve_device("auto", DistInfo(1, 2, 1)) == torch.device("cuda:1")  # the rank's own GPU
+    assert resolve_device("cuda", DistInfo(1, 2, 1)) == torch.device("cuda:1")  # a bare cuda under torchrun
+    assert resolve_device("cuda", DistInfo()) == torch.device("cuda")  # one process: as given
+    assert resolve_device("cuda:0", DistInfo(1, 2, 1)) == torch.device("cuda:0")  # an index: as given
