@@ -33,7 +33,7 @@ from diffadapter_agent.agent.navsim_compat import (
     make_trajectory,
 )
 from diffadapter_agent.agent.targets import TrajectoryTargetBuilder, future_poses
-from diffadapter_agent.distributed import check_device
+from diffadapter_agent.training.distributed import check_device
 from diffadapter_agent.model.checkpoint import (load_checkpoint, load_trainable_weights, save_checkpoint,
                                                trainable_state_dict)
 from navsim_bridge.paths import resolve_paths

@@ -1,6 +1,6 @@
 """`DiffAdapterAgent`: DiffAdapterVLA as a NAVSIM agent (and, without NAVSIM, as a standalone planner).
 
-Interface (NAVSIM's `AbstractAgent`, ../shared/reference/navsim.md §1): `name`, `initialize`,
+Interface (NAVSIM's `AbstractAgent`, `navsim/agents/abstract_agent.py`): `name`, `initialize`,
 `get_sensor_config` (CAM_F0 of the current frame; ego statuses always come with the input),
 `get_feature_builders` / `get_target_builders`, `forward` -> {"trajectory": [B, 8, 3]}, `compute_loss`,
 `get_optimizers`, `get_training_callbacks`, `compute_trajectory`. Plus what `pdms-eval` and `diffadapter-train`
@@ -32,7 +32,7 @@ from diffadapter_agent.agent.navsim_compat import (AbstractAgent, AbstractFeatur
 from diffadapter_agent.agent.processor import DiffAdapterFeatureBuilder, FeatureProcessor, initial_noise
 from diffadapter_agent.agent.setup import TINY, AgentSetup
 from diffadapter_agent.agent.targets import TrajectoryTargetBuilder
-from diffadapter_agent.distributed import check_device
+from diffadapter_agent.training.distributed import check_device
 from diffadapter_agent.model.backbone.prompt import ConditionFeatures
 from diffadapter_agent.model.checkpoint import (Checkpoint, CheckpointError, backbone_fingerprint,
                                                check_backbone_fingerprint, check_state_dict, load_checkpoint,
@@ -40,7 +40,7 @@ from diffadapter_agent.model.checkpoint import (Checkpoint, CheckpointError, bac
 from diffadapter_agent.model.diffusion import NoiseSchedule, PoseNormalizer
 from diffadapter_agent.model.planner import DiffusionPlanner
 from diffadapter_agent.model.vla import ConditionCache
-from diffadapter_agent.optim import OptimConfig, build_optimizer, build_scheduler
+from diffadapter_agent.training.optim import OptimConfig, build_optimizer, build_scheduler
 
 CHECKPOINT_KIND = "diffadapter"
 
@@ -147,7 +147,7 @@ class DiffAdapterAgent(AbstractAgent):
 
     def get_training_callbacks(self) -> list:
         try:  # pytorch_lightning is optional (NAVSIM's trainer brings it)
-            from diffadapter_agent.lightning_export import ExportCheckpointCallback
+            from diffadapter_agent.training.lightning_export import ExportCheckpointCallback
         except ImportError:  # no pytorch_lightning: nothing to register
             return []
         return [ExportCheckpointCallback(self)]

@@ -17,7 +17,7 @@ import os
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from safetensors import SafetensorError
@@ -177,3 +177,10 @@ def split_features_targets(item: Mapping[str, torch.Tensor]) -> Tuple[Dict[str, 
     features = {k: v for k, v in item.items() if k not in (TARGET_KEY, INDEX_KEY)}
     return features, item[TARGET_KEY]
 
+
+def entries_by_log(entries: Iterable[CacheEntry]) -> Dict[str, List[CacheEntry]]:
+    """Entries grouped by log name, in order (the unit of scoring caches and hold-outs)."""
+    groups: Dict[str, List[CacheEntry]] = {}
+    for e in entries:
+        groups.setdefault(e.log_name, []).append(e)
+    return groups

@@ -1,6 +1,6 @@
 """The two anchors of DiffGRPO besides the policy gradient, and how transitions are scored.
 
-Shapes follow the glossary of :mod:`diffadapter_agent.rft.grpo` (b scenes, g chains, k transitions,
+Shapes follow the glossary of :mod:`diffadapter_agent.training.rft.grpo` (b scenes, g chains, k transitions,
 t poses, c channels).
 
 **Transition log-density.** A denoising transition is an isotropic Gaussian N(x_{k+1}; mu_theta(x_k), s_k^2)
