@@ -3,6 +3,7 @@ reproducibility against the shipped run's logged losses, and the demo's agents r
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,8 @@ from diffadapter_agent.pretrain.cli import directory_checksum
 
 SHIPPED_LOSSES = SHIPPED_DIR.parent / "mini_vlm_losses.jsonl"
 SHIPPED_SHA = SHIPPED_DIR.parent / "mini_vlm.sha256"
+SHIPPED_CONFIG = SHIPPED_DIR.parent / "mini_vlm_pretrain_config.json"
+REPLAYED_STEPS = 2
 
 
 def test_shipped_model_matches_its_checksum_and_loads_like_cosmos():
@@ -27,18 +30,57 @@ def test_shipped_model_matches_its_checksum_and_loads_like_cosmos():
     assert backbone.processor is not None and not any(p.requires_grad for p in backbone.parameters())
 
 
-@pytest.mark.slow
-def test_pretraining_command_reproduces_the_shipped_runs_first_losses(tmp_path):
-    """The documented command (defaults: world seed 1000, seed 0), stopped after 2 steps, logs the shipped run's
-    first two losses (the warm-up learning rate does not depend on the step budget). Writes the pretraining
-    world (a few minutes)."""
-    from diffadapter_agent.pretrain.cli import main
+class _DrawnRecords(Sequence):
+    """A record list of the shipped run's length that holds only the records its replayed steps drew: any
+    other index raises KeyError, so the replay cannot silently train on something else."""
 
-    assert main(["--out", str(tmp_path / "run"), "--steps", "2", "--no-progress", "--workers", "2"]) == 0
-    ours = [json.loads(x) for x in (tmp_path / "run" / "train" / "losses.jsonl").read_text().splitlines()]
-    shipped = [json.loads(x) for x in SHIPPED_LOSSES.read_text().splitlines()][:2]
-    assert [r["step"] for r in ours] == [r["step"] for r in shipped] == [0, 1]
-    for a, b in zip(ours, shipped):
+    def __init__(self, length: int, by_index: dict):
+        self._length, self._by_index = length, by_index
+
+    def __len__(self) -> int:
+        return self._length
+
+    def __getitem__(self, index):
+        return self._by_index[int(index)]
+
+
+@pytest.mark.slow
+def test_pretraining_replays_the_shipped_runs_first_losses(tmp_path):
+    """The shipped run's first steps come back from its seeds. Only the logs those steps drew are written
+    (`WorldConfig.only_logs`: every log is planned, so a written log is byte for byte the whole world's), their
+    QA records are rebuilt from the world's ground truth, and the trainer runs with the shipped settings over a
+    record list of the shipped length: the batch draw must name the logged scenes, and the losses must match."""
+    from navsim_bridge.synth import write_world
+
+    from diffadapter_agent.pretrain.cli import pretrain_world_config
+    from diffadapter_agent.pretrain.data import scene_records
+    from diffadapter_agent.pretrain.model import MiniVLMConfig
+    from diffadapter_agent.pretrain.trainer import PretrainConfig, batch_indices, pretrain
+
+    shipped = json.loads(SHIPPED_CONFIG.read_text())
+    rows = [json.loads(x) for x in SHIPPED_LOSSES.read_text().splitlines()][:REPLAYED_STEPS]
+    settings = dict(shipped["pretrain"], steps=REPLAYED_STEPS, save_every=REPLAYED_STEPS)
+    cfg = PretrainConfig(**settings)
+    assert REPLAYED_STEPS <= cfg.warmup_steps  # warm-up learning rates do not depend on the step budget
+    model_cfg = MiniVLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in shipped["model"].items()})
+    world = shipped["world"]
+    logs = sorted({scene.split("/")[0] for row in rows for scene in row["scenes"]})
+    indices = sorted({int(name.split("-")[2]) for name in logs})  # synth-<seed>-<index>-<layout>
+    root = tmp_path / "world"
+    manifest = write_world(root, pretrain_world_config(world["seed"], world["scenes"], workers=2,
+                                                       only_logs=indices))
+    assert sorted(entry["log_name"] for entry in manifest["logs"]) == logs
+    records = {f"{rec['log_name']}/{rec['token']}": rec for rec in scene_records(str(root), "navtrain")}
+    by_index = {}
+    for row in rows:
+        drawn = batch_indices(cfg.seed, row["step"], shipped["records"], cfg.batch_size)
+        for index, scene in zip(drawn, row["scenes"], strict=True):
+            by_index[int(index)] = records[scene]
+    pretrain(_DrawnRecords(shipped["records"], by_index), tmp_path / "train", cfg, model_cfg, progress=False)
+    ours = [json.loads(x) for x in (tmp_path / "train" / "losses.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in ours] == [r["step"] for r in rows] == list(range(REPLAYED_STEPS))
+    for a, b in zip(ours, rows):
+        assert a["scenes"] == b["scenes"]
         assert a["lr"] == pytest.approx(b["lr"])
         assert a["loss"] == pytest.approx(b["loss"], abs=1e-4)
 

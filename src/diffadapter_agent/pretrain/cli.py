@@ -34,13 +34,21 @@ WORLD_SCENES = 280
 WORLD_FRAMES_PER_LOG = 20
 
 
+def pretrain_world_config(seed: int, scenes: int, workers: int = 1, only_logs=None):
+    """The pretraining world's `WorldConfig` (640x360 CAM_F0, short logs); `only_logs` writes a subset of it."""
+    from navsim_bridge.synth import FrameOptions, WorldConfig
+
+    return WorldConfig(n_scenes=scenes, seed=seed, frames_per_log=WORLD_FRAMES_PER_LOG,
+                       frames=FrameOptions(640, 360), workers=workers,
+                       only_logs=None if only_logs is None else tuple(only_logs))
+
+
 def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1) -> None:
-    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+    from navsim_bridge.synth import write_world
 
     if (root / "world.json").exists():
         return
-    write_world(root, WorldConfig(n_scenes=scenes, seed=seed, frames_per_log=WORLD_FRAMES_PER_LOG,
-                                  frames=FrameOptions(640, 360), workers=workers))
+    write_world(root, pretrain_world_config(seed, scenes, workers))
 
 
 def build_records(data_root: Path, splits: Sequence[str], path: Path) -> list:
@@ -125,7 +133,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not args.eval_only:
             from .trainer import pretrain
 
-            model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None)
+            world = None if args.world else {"seed": args.world_seed, "scenes": args.world_scenes,
+                                             "frames_per_log": WORLD_FRAMES_PER_LOG}
+            model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None,
+                                 meta={"world": world})
             checksum = directory_checksum(model_dir)
             (out / "train" / "model.sha256").write_text(checksum + "\n")
             print(f"== saved {model_dir} (sha256 of its files: {checksum})", flush=True)

@@ -1,6 +1,7 @@
 """The mini-VLM's pretraining loop and its teacher-forced evaluation.
 
-Loss: Hugging Face's causal-LM cross-entropy (`Qwen3VLForConditionalGeneration(..., labels=...)`), with labels
+Each logged step names its batch's scenes (``log_name/token``), so a run's first steps can be replayed from the
+logs they drew alone (`tests/diffadapter_agent/test_mini_vlm.py`). Loss: Hugging Face's causal-LM cross-entropy (`Qwen3VLForConditionalGeneration(..., labels=...)`), with labels
 on the answer tokens only. Batches are drawn per step from ``default_rng([seed, step])`` (no sampler state), so
 a run resumed from a checkpoint draws exactly the batches an uninterrupted run draws. Checkpoints (model and
 optimizer weights, step) are written to a fresh folder and swapped in by rename; the loss log is truncated to
@@ -95,8 +96,10 @@ def _read_log(path: Path, upto: int) -> List[dict]:
 
 
 def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainConfig(),
-             model_cfg: MiniVLMConfig = MiniVLMConfig(), progress: Optional[bool] = None) -> Path:
-    """Train on `records` for `cfg.steps` steps below `out` (resuming); returns the saved model directory."""
+             model_cfg: MiniVLMConfig = MiniVLMConfig(), progress: Optional[bool] = None,
+             meta: Optional[dict] = None) -> Path:
+    """Train on `records` for `cfg.steps` steps below `out` (resuming); returns the saved model directory.
+    `meta` (e.g. the world's seed and size) is recorded in ``pretrain_config.json`` beside the run's settings."""
     from tqdm.auto import tqdm
 
     if not records:
@@ -117,7 +120,8 @@ def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainC
     rows = _read_log(log_path, start)
     log_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     (out / "pretrain_config.json").write_text(json.dumps({"pretrain": asdict(cfg), "model": model_cfg.to_dict(),
-                                                          "records": len(records)}, indent=1) + "\n")
+                                                          "records": len(records)} | dict(meta or {}),
+                                                         indent=1) + "\n")
     bar = tqdm(total=cfg.steps, initial=start, desc="pretrain", disable=progress is False)
     with open(log_path, "a") as log:
         for step in range(start, cfg.steps):
@@ -132,7 +136,8 @@ def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainC
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             value = float(loss.detach())
-            log.write(json.dumps({"step": step, "loss": round(value, 6), "lr": lr_at(cfg, step)}) + "\n")
+            log.write(json.dumps({"step": step, "loss": round(value, 6), "lr": lr_at(cfg, step),
+                                  "scenes": [f"{rec.get('log_name')}/{rec.get('token')}" for rec in batch]}) + "\n")
             log.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{value:.3f}")

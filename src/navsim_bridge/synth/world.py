@@ -51,6 +51,9 @@ class WorldConfig:
     render: bool = True                 # write camera JPEGs
     intersection_share: float = 0.4     # share of logs on signalised junctions (else corridors)
     workers: int = 1                    # processes writing logs (forked; the result does not depend on it)
+    # write only these log indices (every log is still planned, so each written log, its split and the maps
+    # are those of the whole world); None: all
+    only_logs: tuple[int, ...] | None = None
 
     def log_plan(self) -> tuple[int, int]:
         """(number of logs, frames per log)."""
@@ -143,16 +146,19 @@ def write_world(out: str | Path, config: WorldConfig = WorldConfig(), overwrite:
         jobs.append(_LogJob(i, city, layout, log_rng, f"synth-{config.seed:04d}-{i:05d}-{layout.kind}",
                             "navtest" if i in test_logs else "navtrain"))
     _JOBS = jobs
+    chosen = list(range(n_logs)) if config.only_logs is None else sorted(set(config.only_logs))
+    if chosen and not 0 <= chosen[0] <= chosen[-1] < n_logs:
+        raise ValueError(f"only_logs must index the world's {n_logs} logs, got {list(config.only_logs)}")
     try:
         if config.workers > 1 and "fork" in mp.get_all_start_methods():
-            with mp.get_context("fork").Pool(min(config.workers, n_logs)) as pool:
-                results = pool.starmap(_run_job, [(i, out, config, n_frames) for i in range(n_logs)], chunksize=1)
+            with mp.get_context("fork").Pool(min(config.workers, max(1, len(chosen)))) as pool:
+                results = pool.starmap(_run_job, [(i, out, config, n_frames) for i in chosen], chunksize=1)
         else:
             results = []
-            for i in range(n_logs):
+            for k, i in enumerate(chosen):
                 results.append(_run_job(i, out, config, n_frames))
                 if progress:
-                    print(f"[synth] log {i + 1}/{n_logs} {jobs[i].log_name} ({jobs[i].city}, {jobs[i].split})",
+                    print(f"[synth] log {k + 1}/{len(chosen)} {jobs[i].log_name} ({jobs[i].city}, {jobs[i].split})",
                           file=sys.stderr)
     finally:
         _JOBS = []
@@ -165,8 +171,8 @@ def write_world(out: str | Path, config: WorldConfig = WorldConfig(), overwrite:
     manifest = {
         "generator": "navsim_bridge.synth", "seed": config.seed, "map_version": NUPLAN_MAP_VERSION,
         "n_logs": n_logs, "frames_per_log": n_frames, "scenes": counts,
-        "config": {k: v for k, v in asdict(config).items() if k not in ("frames", "workers")}
-        | {"frames": asdict(config.frames)},
+        "config": {k: v for k, v in asdict(config).items() if k not in ("frames", "workers", "only_logs")}
+        | {"frames": asdict(config.frames)} | ({} if config.only_logs is None else {"only_logs": chosen}),
         "logs": [entry for entry, _ in results],
     }
     (out / "world.json").write_text(json.dumps(manifest, indent=1) + "\n")
