@@ -25,9 +25,12 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, Optional, Sequence
+from typing import TYPE_CHECKING, Dict, Optional, Sequence
+
+if TYPE_CHECKING:
+    from navsim_bridge.compare import Margin
 
 # (run name, pdms-eval agent): the two DiffAdapter runs share the agent class, their checkpoints differ
 AGENTS = (("diffadapter", "diffadapter"), ("final_cache", "diffadapter"), ("constant_velocity", "constant_velocity"),
@@ -162,18 +165,31 @@ def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
 def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints: Dict[str, Path]) -> tuple:
     from navsim_bridge.evaluate import EvalConfig, evaluate
 
-    summaries, pictures = {}, []
+    summaries, pictures, csvs = {}, [], {}
     for name, agent in AGENTS:
         if name == "final_cache" and name not in checkpoints:
             continue
         result = evaluate(EvalConfig(
             split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
             data_root=str(data_root), exp_root=str(exp_root), workers=cfg.workers,
+            out=str(exp_root / "pdms_eval" / f"{name}-navtest"),  # the two DiffAdapter runs share one agent class
             plots=cfg.plots if name == "diffadapter" else 0, progress=cfg.progress))
         summaries[LABELS[name]] = result.summary
+        csvs[name] = result.csv_path
         pictures.extend(result.plots)
         print(f"   {LABELS[name]}: PDMS {100 * result.summary['PDMS']:.1f} ({result.csv_path})", flush=True)
-    return summaries, pictures
+    return summaries, pictures, csvs
+
+
+def margins_over_mlp(data_root: Path, csvs: Dict[str, Path], seed: int = 0) -> Dict[str, "Margin"]:
+    """PDMS margin of each trained DiffAdapter run over the ego-status MLP on the same navtest scenes, with a
+    log-level bootstrap 95 % interval (navsim_bridge.compare)."""
+    from navsim_bridge.compare import paired_log_bootstrap, read_scores, split_logs
+
+    logs = split_logs(data_root, "navtest")
+    mlp = read_scores(csvs["ego_status_mlp"])
+    return {name: paired_log_bootstrap(read_scores(csvs[name]), mlp, logs, seed=seed)
+            for name in ("diffadapter", "final_cache") if name in csvs}
 
 
 def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
@@ -201,16 +217,22 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     _done(t)
     t = _stage("4/4 pdms-eval --split navtest for the trained agent and the baselines")
     checkpoints["ego_status_mlp"] = mlp
-    summaries, pictures = evaluate_stage(cfg, data_root, out, checkpoints)
+    summaries, pictures, csvs = evaluate_stage(cfg, data_root, out, checkpoints)
+    margins = margins_over_mlp(data_root, csvs, cfg.seed)
     _done(t)
     print("\nPDMS on synthetic navtest (percent):\n")
     print(format_summary_table(summaries))
+    print()
+    for name, margin in margins.items():
+        print(f"{LABELS[name]} - ego-status MLP: PDMS {margin.format()}")
     print(f"\nloss curve: {agent_run / 'loss_curve.png'}")
     for path in pictures:
         print(f"picture: {path}")
     total = time.monotonic() - started
     print(f"\ndemo finished in {total / 60:.1f} min; outputs in {out}")
-    (out / "demo_summary.json").write_text(json.dumps({"minutes": total / 60, "summaries": summaries,
+    (out / "demo_summary.json").write_text(json.dumps({"minutes": total / 60, "seed": cfg.seed,
+                                                       "backbone": cfg.backbone, "summaries": summaries,
+                                                       "margins_over_mlp": {k: asdict(m) for k, m in margins.items()},
                                                        "pictures": [str(p) for p in pictures]}, indent=2) + "\n")
     return summaries
 

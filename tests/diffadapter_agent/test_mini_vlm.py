@@ -85,26 +85,17 @@ def test_pretraining_replays_the_shipped_runs_first_losses(tmp_path):
         assert a["loss"] == pytest.approx(b["loss"], abs=1e-4)
 
 
-@pytest.fixture(scope="module")
-def demo_world(tmp_path_factory):
-    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
-
-    root = tmp_path_factory.mktemp("demo_world")
-    write_world(root, WorldConfig(n_scenes=14, seed=4, frames_per_log=20, frames=FrameOptions(160, 90)))
-    return root
-
-
 @pytest.mark.slow
-def test_demo_agents_on_the_mini_vlm_are_reproducible_from_the_seed(demo_world, tmp_path):
+def test_demo_agents_on_the_mini_vlm_are_reproducible_from_the_seed(small_synth_world, tmp_path):
     from safetensors.torch import load_file
 
     from diffadapter_agent.demo import DemoConfig, train_agent_stage
 
     cfg = DemoConfig(out=str(tmp_path), backbone="mini", train_steps=3, batch_size=4, warmup_steps=1, progress=False)
-    runs = [train_agent_stage(cfg, demo_world, tmp_path / name / "runs" / "agent") for name in ("a", "b")]
+    runs = [train_agent_stage(cfg, small_synth_world, tmp_path / name / "runs" / "agent") for name in ("a", "b")]
     other = train_agent_stage(DemoConfig(out=str(tmp_path), backbone="mini", train_steps=3, batch_size=4,
                                          warmup_steps=1, seed=1,
-                                         progress=False), demo_world, tmp_path / "c" / "runs" / "agent")
+                                         progress=False), small_synth_world, tmp_path / "c" / "runs" / "agent")
 
     def weights(run: Path) -> dict:
         files = sorted(run.rglob("*.safetensors"))

@@ -76,18 +76,9 @@ def test_labels_cover_exactly_the_answers():
         answer_masks(enc["input_ids"], tok, [len(pairs) + 1])
 
 
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
-
-    root = tmp_path_factory.mktemp("pretrain_world")
-    write_world(root, WorldConfig(n_scenes=14, seed=3, frames_per_log=20, frames=FrameOptions(160, 90)))
-    return root
-
-
 @pytest.mark.slow
-def test_records_match_facts_and_resumed_training_matches_uninterrupted(tiny_world, tmp_path):
-    records = scene_records(str(tiny_world), "navtrain")
+def test_records_match_facts_and_resumed_training_matches_uninterrupted(small_synth_world, tmp_path):
+    records = scene_records(str(small_synth_world), "navtrain")
     assert records and all(len(r["qa"]) == len(qa.QUESTIONS) for r in records)
     assert all(ans in qa.answer_sets()[q] for r in records for q, ans in r["qa"])
     cfg = PretrainConfig(steps=3, batch_size=2, save_every=2, warmup_steps=1)

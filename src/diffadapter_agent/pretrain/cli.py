@@ -30,7 +30,7 @@ from typing import Optional, Sequence
 from .trainer import PretrainConfig
 
 WORLD_SEED = 1000
-WORLD_SCENES = 280
+WORLD_SCENES = 2000
 WORLD_FRAMES_PER_LOG = 20
 
 

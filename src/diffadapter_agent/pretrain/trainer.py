@@ -27,15 +27,15 @@ from .qa import QUESTION_TYPES
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    steps: int = 60  # optimizer steps
-    batch_size: int = 4  # frames per step
+    steps: int = 2400  # optimizer steps
+    batch_size: int = 8  # frames per step
     lr: float = 2e-3  # peak learning rate (AdamW)
     min_lr: float = 1e-4  # cosine floor
     warmup_steps: int = 15
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     seed: int = 0  # weight init and batch draws
-    save_every: int = 25  # steps between checkpoints
+    save_every: int = 100  # steps between checkpoints
     threads: Optional[int] = None  # torch CPU threads (None: torch's default)
 
     def __post_init__(self) -> None:
