@@ -58,7 +58,7 @@ class DemoConfig:
     seed: int = 0
     image_width: int = 640  # [px] CAM_F0
     image_height: int = 360  # [px]
-    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: still undertrained,
+    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: +1.6 PDMS so far,
     # see docs/mini-vlm.md) or a model directory
     backbone: str = "tiny"
     train_steps: int = 1500  # optimizer steps of each DiffAdapter agent
@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed, help="world and training seed (default: %(default)s)")
     p.add_argument("--backbone", default=d.backbone,
                    help="frozen VLM: 'tiny' (the random toy VLM), 'mini' (the shipped pretrained mini driving-VLM, "
-                        "still undertrained; adds the final-cache baseline) or a Hugging Face model directory "
+                        "pretrained on a world of its own; adds the final-cache baseline) or a Hugging Face model directory "
                         "(default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps,
                    help="optimizer steps of each DiffAdapter agent (default: %(default)s)")
