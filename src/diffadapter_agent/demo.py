@@ -27,10 +27,17 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence
 
-if TYPE_CHECKING:
-    from navsim_bridge.compare import Margin
+import torch
+
+from navsim_bridge.compare import Margin, paired_log_bootstrap, read_scores, split_logs
+from navsim_bridge.evaluate import EvalConfig, evaluate, format_summary_table
+from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+
+from .agent.baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
+from .pretrain import shipped_model_dir
+from .training.sft import TrainConfig, train
 
 # (run name, pdms-eval agent): the two DiffAdapter runs share the agent class, their checkpoints differ
 AGENTS = (("diffadapter", "diffadapter"), ("final_cache", "diffadapter"), ("constant_velocity", "constant_velocity"),
@@ -45,8 +52,6 @@ def resolve_backbone(name: str) -> str:
     """"mini" -> the shipped model directory; "tiny" and paths are returned as given."""
     if name != MINI:
         return name
-    from .pretrain import shipped_model_dir
-
     return str(shipped_model_dir())
 
 
@@ -99,8 +104,6 @@ def _done(start: float) -> None:
 
 
 def write_world_stage(cfg: DemoConfig, data_root: Path) -> None:
-    from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
-
     if (data_root / "world.json").exists():
         manifest = json.loads((data_root / "world.json").read_text())
         print(f"   reusing {data_root}: navtrain {manifest['scenes']['navtrain']} scenes, "
@@ -126,8 +129,6 @@ def agent_settings(cfg: DemoConfig, interface: str = "inside") -> dict:
 
 
 def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside") -> Path:
-    from .training.sft import TrainConfig, train
-
     result = train(TrainConfig(
         split="navtrain", data_root=str(data_root), exp_root=str(run_dir.parent.parent), out=str(run_dir),
         val_fraction=cfg.val_fraction,
@@ -146,10 +147,6 @@ def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface
 
 
 def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
-    import torch
-
-    from diffadapter_agent.agent.baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
-
     if (ckpt / "model.safetensors").exists():
         print(f"   reusing {ckpt}")
         return ckpt
@@ -163,8 +160,6 @@ def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
 
 
 def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints: Dict[str, Path]) -> tuple:
-    from navsim_bridge.evaluate import EvalConfig, evaluate
-
     summaries, pictures, csvs = {}, [], {}
     for name, agent in AGENTS:
         if name == "final_cache" and name not in checkpoints:
@@ -181,11 +176,9 @@ def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints
     return summaries, pictures, csvs
 
 
-def margins_over_mlp(data_root: Path, csvs: Dict[str, Path], seed: int = 0) -> Dict[str, "Margin"]:
+def margins_over_mlp(data_root: Path, csvs: Dict[str, Path], seed: int = 0) -> Dict[str, Margin]:
     """PDMS margin of each trained DiffAdapter run over the ego-status MLP on the same navtest scenes, with a
     log-level bootstrap 95 % interval (navsim_bridge.compare)."""
-    from navsim_bridge.compare import paired_log_bootstrap, read_scores, split_logs
-
     logs = split_logs(data_root, "navtest")
     mlp = read_scores(csvs["ego_status_mlp"])
     return {name: paired_log_bootstrap(read_scores(csvs[name]), mlp, logs, seed=seed)
@@ -193,8 +186,6 @@ def margins_over_mlp(data_root: Path, csvs: Dict[str, Path], seed: int = 0) -> D
 
 
 def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
-    from navsim_bridge.evaluate import format_summary_table
-
     started = time.monotonic()
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
