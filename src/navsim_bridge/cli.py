@@ -10,6 +10,10 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from .cache.runner import build_split_cache
+from .paths import resolve_paths
+from .scenes import load_split
+
 PROG = "navsim-bridge"
 
 
@@ -64,10 +68,6 @@ def _run_synth(args: argparse.Namespace) -> int:
 
 
 def _run_cache(args: argparse.Namespace) -> int:
-    from .cache.runner import build_split_cache
-    from .paths import resolve_paths
-    from .scenes import load_split
-
     if args.workers < 1:
         return _fail("--workers must be >= 1")
     paths = resolve_paths(args.data_root, args.maps_root, None, args.devkit_root)

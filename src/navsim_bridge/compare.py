@@ -16,6 +16,9 @@ from typing import Dict, Iterable, Mapping
 
 import numpy as np
 
+from .paths import resolve_paths
+from .scenes import index_scenes, load_split
+
 
 @dataclass(frozen=True)
 class Margin:
@@ -49,9 +52,6 @@ def read_scores(path: str | Path, column: str = "score") -> Dict[str, float]:
 
 def split_logs(data_root: str | Path, split: str) -> Dict[str, str]:
     """token -> log name of every scene of `split` below `data_root` (reads one log at a time)."""
-    from .paths import resolve_paths
-    from .scenes import index_scenes, load_split
-
     paths = resolve_paths(data_root=str(data_root))
     info = load_split(split, paths.data_root, paths.devkit_root)
     return {token: entry.log_name for entry in index_scenes(paths.log_dir(info.data_split), info.scene_filter)

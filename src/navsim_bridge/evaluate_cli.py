@@ -21,7 +21,9 @@ from typing import Any, Optional, Sequence
 
 import yaml
 
-from .agent_registry import BUILTIN_AGENTS
+from .agent_registry import BUILTIN_AGENTS, AgentLoadError
+from .evaluate import EvalConfig, EvaluationError, evaluate, format_summary_table
+from .scenes import yaml_error_line
 
 
 def _agent_arg(text: str) -> tuple[str, Any]:
@@ -31,8 +33,6 @@ def _agent_arg(text: str) -> tuple[str, Any]:
     try:
         return key, yaml.safe_load(value)
     except yaml.YAMLError as err:
-        from .scenes import yaml_error_line
-
         raise argparse.ArgumentTypeError(f"{key}: the value {value!r} is not valid YAML ({yaml_error_line(err)})") from None
 
 
@@ -89,8 +89,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    from .agent_registry import AgentLoadError
-    from .evaluate import EvalConfig, EvaluationError, evaluate, format_summary_table
 
     try:
         cfg = EvalConfig(

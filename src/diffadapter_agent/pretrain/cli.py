@@ -27,7 +27,13 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from .trainer import PretrainConfig
+from transformers import Qwen3VLForConditionalGeneration
+
+from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+
+from ..model.backbone.processor import load_processor
+from .data import read_records, scene_records, write_records
+from .trainer import PretrainConfig, answer_accuracy, pretrain
 
 WORLD_SEED = 1000
 WORLD_SCENES = 2000
@@ -36,24 +42,18 @@ WORLD_FRAMES_PER_LOG = 20
 
 def pretrain_world_config(seed: int, scenes: int, workers: int = 1, only_logs=None):
     """The pretraining world's `WorldConfig` (640x360 CAM_F0, short logs); `only_logs` writes a subset of it."""
-    from navsim_bridge.synth import FrameOptions, WorldConfig
-
     return WorldConfig(n_scenes=scenes, seed=seed, frames_per_log=WORLD_FRAMES_PER_LOG,
                        frames=FrameOptions(640, 360), workers=workers,
                        only_logs=None if only_logs is None else tuple(only_logs))
 
 
 def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1) -> None:
-    from navsim_bridge.synth import write_world
-
     if (root / "world.json").exists():
         return
     write_world(root, pretrain_world_config(seed, scenes, workers))
 
 
 def build_records(data_root: Path, splits: Sequence[str], path: Path) -> list:
-    from .data import read_records, scene_records, write_records
-
     if path.is_file():
         return read_records(path)
     records = [rec for split in splits for rec in scene_records(str(data_root), split)]
@@ -71,11 +71,6 @@ def directory_checksum(directory: Path) -> str:
 
 
 def evaluate_model(model_dir: Path, records: Sequence[dict], train_records: Sequence[dict], out: Path) -> dict:
-    from transformers import Qwen3VLForConditionalGeneration
-
-    from diffadapter_agent.model.backbone.processor import load_processor
-    from .trainer import answer_accuracy
-
     model = Qwen3VLForConditionalGeneration.from_pretrained(str(model_dir), dtype="float32")
     processor = load_processor(model_dir, local_files_only=True)
     table = answer_accuracy(model, processor, records, train_records=train_records)
@@ -131,8 +126,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"== {len(records)} QA records ({out / 'qa-navtrain.jsonl'})", flush=True)
         model_dir = out / "train" / "model"
         if not args.eval_only:
-            from .trainer import pretrain
-
             world = None if args.world else {"seed": args.world_seed, "scenes": args.world_scenes,
                                              "frames_per_log": WORLD_FRAMES_PER_LOG}
             model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None,

@@ -14,6 +14,11 @@ from typing import Dict, Iterable, List, Sequence, Tuple
 import numpy as np
 import torch
 
+from navsim_bridge.cache.mapview import load_road_map
+from navsim_bridge.facts import scene_facts
+from navsim_bridge.paths import resolve_paths
+from navsim_bridge.scenes import SceneLoader, load_split
+
 from .qa import QUESTION_TYPES, conversation, frame_qa
 
 IGNORE = -100  # label of tokens without loss
@@ -21,11 +26,6 @@ IGNORE = -100  # label of tokens without loss
 
 def scene_records(data_root: str, split: str) -> List[dict]:
     """Records of every scene of `split` below `data_root` (logs, maps and CAM_F0 file names)."""
-    from navsim_bridge.cache.mapview import load_road_map
-    from navsim_bridge.facts import scene_facts
-    from navsim_bridge.paths import resolve_paths
-    from navsim_bridge.scenes import SceneLoader, load_split
-
     paths = resolve_paths(data_root=data_root)
     split_info = load_split(split, paths.data_root, paths.devkit_root)
     loader = SceneLoader.for_split_name(split, paths)
