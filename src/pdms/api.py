@@ -27,6 +27,7 @@ from .metrics import (
 )
 from .rollout import simulate as _simulate
 from .scenario import CANDIDATE_POSES, Scenario, Scene, ScenarioError, build_lookups
+from .se2 import STATE_DIM
 
 COLUMNS = (
     "token",
@@ -162,7 +163,7 @@ def _metrics(states: np.ndarray, scene_of: np.ndarray | None, table: ObjectTable
 
 def _check_states(token: str, states: np.ndarray, config: PDMSConfig) -> np.ndarray:
     states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 3 or states.shape[1:] != (config.num_poses + 1, 11):
+    if states.ndim != 3 or states.shape[1:] != (config.num_poses + 1, STATE_DIM):
         raise ValueError(f"scene {token}: states must have shape (P, 41, 11), got {states.shape}")
     if not np.isfinite(states).all():
         raise ValueError(f"scene {token}: states must be finite")
@@ -287,7 +288,7 @@ def score_batch(
         scenes = [scene for scene, _ in pending]
         build_lookups(scenes)
         poses = _proposal_poses_many(scenes, candidates)
-        inits = [np.broadcast_to(scene.initial_state, (n, 11)) for scene, n in pending]
+        inits = [np.broadcast_to(scene.initial_state, (n, STATE_DIM)) for scene, n in pending]
         states = simulate(np.concatenate(inits, axis=0), np.concatenate(poses, axis=0), config)
         start = 0
         group: list[tuple[Scene, int]] = []

@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import PACIFICA, BicycleConfig
-from .tracker import AX, HEADING, STEERING, STEERING_RATE, VX, X, Y, YAW_ACCEL, YAW_RATE
 
-TWO_PI = 2.0 * np.pi
+TWO_PI = 2.0 * np.pi  # the new heading is wrapped by pdms.se2.principal_value, written inline for Python floats
 
 
 @dataclass(frozen=True)
@@ -62,23 +61,3 @@ class NumpyOps:
     """Array operations for the batched step functions."""
 
     sin, cos, tan, atan2, where, clip = np.sin, np.cos, np.tan, np.arctan2, np.where, np.clip
-
-
-def propagate(
-    states: np.ndarray,
-    accel_cmd: np.ndarray,
-    steering_rate_cmd: np.ndarray,
-    dt: float,
-    cfg: BicycleConfig = BicycleConfig(),
-    wheel_base: float = PACIFICA.wheel_base,
-) -> np.ndarray:
-    """Next states (P, 11) from states (P, 11) and commands (P,), (P,) after ``dt`` seconds."""
-    c = BicycleConstants.build(cfg, dt, wheel_base)
-    x, y, h, v, a, d, rate, w, alpha = bicycle_step(
-        NumpyOps, c, states[:, X], states[:, Y], states[:, HEADING], states[:, VX], states[:, AX],
-        states[:, STEERING], states[:, YAW_RATE], accel_cmd, steering_rate_cmd,
-    )
-    out = np.zeros_like(states)
-    out[:, X], out[:, Y], out[:, HEADING], out[:, VX], out[:, AX] = x, y, h, v, a
-    out[:, STEERING], out[:, STEERING_RATE], out[:, YAW_RATE], out[:, YAW_ACCEL] = d, rate, w, alpha
-    return out

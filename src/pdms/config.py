@@ -1,8 +1,10 @@
 """Constants and configuration of the PDM score (NAVSIM v1.1 defaults).
 
-Three groups of numbers live here:
+The numbers here:
 
 * :data:`PACIFICA` — the ego vehicle (nuPlan's Chrysler Pacifica); not configurable, as in NAVSIM.
+  :data:`CANDIDATE_SAMPLING` (8 poses at 0.5 s: what an agent outputs) and :data:`SCORING_SAMPLING` (40 steps
+  of 0.1 s) — the two trajectory samplings. The state layout and SE(2) maths are in :mod:`pdms.se2`.
 * :class:`TrackerConfig` / :class:`BicycleConfig` — the LQR tracker and kinematic bicycle model that
   turn a proposal into simulated states.
 * :class:`PDMSConfig` — metric thresholds and aggregation weights (v1.1). An RL reward may, for instance, use
@@ -50,6 +52,23 @@ class VehicleParameters:
 
 
 PACIFICA = VehicleParameters()
+
+
+@dataclass(frozen=True)
+class TrajectorySampling:
+    """``num_poses`` poses after t0, ``interval_s`` apart (nuPlan ``TrajectorySampling``); pose k at ``k * interval_s``,
+    k = 1 ... num_poses."""
+
+    num_poses: int
+    interval_s: float  # [s]
+
+    @property
+    def time_horizon_s(self) -> float:  # [s]
+        return self.num_poses * self.interval_s
+
+
+CANDIDATE_SAMPLING = TrajectorySampling(num_poses=8, interval_s=0.5)  # an agent's trajectory: t = 0.5 ... 4.0 s
+SCORING_SAMPLING = TrajectorySampling(num_poses=40, interval_s=0.1)  # simulation and scoring (NAVSIM v1.1 / v2.2)
 
 
 @dataclass(frozen=True)
@@ -120,8 +139,8 @@ class PDMSConfig:
     comfort: ComfortBounds = ComfortBounds()
 
     # simulation
-    num_poses: int = 40  # simulated steps after t0
-    interval_s: float = 0.1  # [s] simulation / scoring step
+    num_poses: int = SCORING_SAMPLING.num_poses  # simulated steps after t0 (40)
+    interval_s: float = SCORING_SAMPLING.interval_s  # [s] simulation / scoring step (0.1)
     tracker: TrackerConfig = TrackerConfig()
     bicycle: BicycleConfig = BicycleConfig()
 
@@ -130,7 +149,7 @@ class PDMSConfig:
         weights = (self.progress_weight, self.ttc_weight, self.comfort_weight, self.driving_direction_weight)
         if any(w < 0 for w in weights) or sum(weights) <= 0:
             raise ValueError(f"PDMSConfig: weights must be >= 0 with a positive sum, got {weights}")
-        if self.num_poses != 40 or abs(self.interval_s - 0.1) > 1e-12:
+        if self.num_poses != SCORING_SAMPLING.num_poses or abs(self.interval_s - SCORING_SAMPLING.interval_s) > 1e-12:
             raise ValueError("PDMSConfig: only the v1.1 sampling (40 steps of 0.1 s) is supported")
         horizon_s = self.num_poses * self.interval_s
         ranges = {  # field -> (low, high), both inclusive
@@ -239,8 +258,8 @@ class EPDMSConfig:
     extended_comfort_max_gap_s: float = 0.55  # [s] tokens of one log this close in start time are paired
 
     # simulation
-    num_poses: int = 40
-    interval_s: float = 0.1  # [s]
+    num_poses: int = SCORING_SAMPLING.num_poses  # 40
+    interval_s: float = SCORING_SAMPLING.interval_s  # [s] 0.1
     tracker: TrackerConfig = TrackerConfig()
     bicycle: BicycleConfig = BicycleConfig()
 
@@ -249,7 +268,7 @@ class EPDMSConfig:
                    self.two_frame_extended_comfort_weight)
         if any(w < 0 for w in weights) or sum(weights[:4]) <= 0:
             raise ValueError(f"EPDMSConfig: weights must be >= 0 with a positive sum without EC, got {weights}")
-        if self.num_poses != 40 or abs(self.interval_s - 0.1) > 1e-12:
+        if self.num_poses != SCORING_SAMPLING.num_poses or abs(self.interval_s - SCORING_SAMPLING.interval_s) > 1e-12:
             raise ValueError("EPDMSConfig: only the v2.2 sampling (40 steps of 0.1 s) is supported")
 
     @property

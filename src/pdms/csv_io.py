@@ -38,8 +38,9 @@ import numpy as np
 import pandas as pd
 
 from .api import COLUMNS
+from .config import CANDIDATE_SAMPLING
 
-NUM_POSES = 8  # poses per trajectory (0.5 s .. 4.0 s)
+NUM_POSES = CANDIDATE_SAMPLING.num_poses  # poses per trajectory (0.5 s .. 4.0 s)
 LONG_COLUMNS = ("token", "step", "x", "y", "heading")
 WIDE_COLUMNS = ("token",) + tuple(f"{c}{k}" for k in range(1, NUM_POSES + 1) for c in ("x", "y", "heading"))
 

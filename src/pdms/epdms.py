@@ -32,7 +32,7 @@ import shapely
 from .api import _check_candidates, _proposal_poses, scene_and_candidates, simulate
 from .config import EPDMSConfig
 from .geometry import CENTER, ONCOMING_TRAFFIC, closed_ring, ego_areas, ego_coords
-from .interpolation import candidate_poses_to_global, principal_value
+from .interpolation import candidate_poses_to_global
 from .metrics import (drivable_area_compliance, driving_direction_compliance, no_at_fault_collisions,
                       raw_progress, time_to_collision_within_bound)
 from .metrics.comfort import EXTENDED_COMFORT_TERMS, comfort_terms_v2, extended_comfort_rms
@@ -40,6 +40,7 @@ from .metrics.lane_keeping import lane_keeping
 from .metrics.traffic_light import traffic_light_compliance
 from .scenario import Observation, Scenario, ScenarioError, Scene
 from .scene_v2 import PastHuman
+from .se2 import POINT, STATE_DIM, StateIndex, principal_value
 
 METRICS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")  # per-scene metrics, filter order
 MULTIPLIERS = ("nc", "dac", "ddc", "tlc")
@@ -193,11 +194,11 @@ def history_states(past: PastHuman) -> np.ndarray:
     times = np.clip(np.arange(t[0], t[-1], 100_000, dtype=np.int64), t[0], t[-1])[:-1]
     linear = _interp1d(t, past.states[:, :7], times)  # x, y, vx, vy, ax, ay, steering angle
     heading = principal_value(_interp1d(t, np.unwrap(past.states[:, 7:8], axis=0), times)[:, 0])
-    out = np.zeros((len(times), 11))
-    out[:, [0, 1]] = linear[:, :2]
-    out[:, 2] = heading
-    out[:, 3:7] = linear[:, 2:6]
-    out[:, 7] = linear[:, 6]
+    out = np.zeros((len(times), STATE_DIM))
+    out[:, POINT] = linear[:, :2]
+    out[:, StateIndex.HEADING] = heading
+    out[:, StateIndex.VX:StateIndex.AY + 1] = linear[:, 2:6]
+    out[:, StateIndex.STEERING] = linear[:, 6]
     return out
 
 

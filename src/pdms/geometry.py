@@ -24,6 +24,7 @@ import numpy as np
 import shapely
 
 from .config import AGENT_TYPES, DRIVABLE_TYPES, LANE_TYPES, PACIFICA, RED_LIGHT_MARKER
+from .se2 import POINT, StateIndex
 
 if TYPE_CHECKING:  # pragma: no cover
     from .scenario import MapObject, Observation
@@ -48,9 +49,9 @@ def box_coords(centers: np.ndarray, headings: np.ndarray, half_length, half_widt
 
 def ego_coords(states: np.ndarray) -> np.ndarray:
     """Ego footprint corners and centre (P, T, 5, 2) of rear-axle states (P, T, >=3)."""
-    headings = states[..., 2]
+    headings = states[..., StateIndex.HEADING]
     offset = PACIFICA.rear_axle_to_center
-    centers = states[..., :2] + np.stack([offset * np.cos(headings), offset * np.sin(headings)], axis=-1)
+    centers = states[..., POINT] + np.stack([offset * np.cos(headings), offset * np.sin(headings)], axis=-1)
     return box_coords(centers, headings, PACIFICA.half_length, PACIFICA.half_width)
 
 
@@ -275,7 +276,7 @@ def ego_areas(
     scene_of = np.zeros(num_p, dtype=np.int64) if scene_of is None else scene_of
     corners = coords[:, :, :4].reshape(num_s, 4, 2)
     centers = coords[:, :, CENTER].reshape(num_s, 2)
-    rears = states[..., :2].reshape(num_s, 2)
+    rears = states[..., POINT].reshape(num_s, 2)
     multiple = np.zeros(num_s, dtype=bool)
     oncoming = np.ones(num_s, dtype=bool)
     in_intersection = np.zeros(num_s, dtype=bool)

@@ -21,18 +21,11 @@ from typing import Sequence
 
 import numpy as np
 
-NUM_STEPS = 41  # t = 0.0 ... 4.0 s
-STEP_S = 0.1  # [s]
+from .config import CANDIDATE_SAMPLING, SCORING_SAMPLING
+from .se2 import compose, principal_value, relative_to_absolute
 
-
-def principal_value(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi) (nuPlan ``principal_value``)."""
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
-def normalize_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi] via ``arctan2(sin, cos)`` (NAVSIM ``normalize_angle``)."""
-    return np.arctan2(np.sin(angle), np.cos(angle))
+NUM_STEPS = SCORING_SAMPLING.num_poses + 1  # 41: t = 0.0 ... 4.0 s
+STEP_S = SCORING_SAMPLING.interval_s  # [s] 0.1
 
 
 @lru_cache(maxsize=4096)
@@ -46,24 +39,14 @@ def sampling_times_us(timestamp_us: int, num_steps: int = NUM_STEPS, step_s: flo
 
 
 @lru_cache(maxsize=4096)
-def candidate_node_times_us(timestamp_us: int, num_poses: int = 8, interval_s: float = 0.5) -> np.ndarray:
+def candidate_node_times_us(timestamp_us: int, num_poses: int = CANDIDATE_SAMPLING.num_poses,
+                            interval_s: float = CANDIDATE_SAMPLING.interval_s) -> np.ndarray:
     """(num_poses,) int64 node times of an ego-frame trajectory (nuPlan ``_get_fixed_timesteps``)."""
     times_s = np.arange(0.0, num_poses * interval_s, interval_s)[:num_poses] + interval_s
     times_s = times_s + timestamp_us * 1e-6
     out = np.array([int(t * 1e6) for t in times_s], dtype=np.int64)
     out.flags.writeable = False  # cached: shared between calls
     return out
-
-
-def relative_to_absolute(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Compose ego-frame poses (..., 3) with the origin pose (3,) as SE(2) matrices -> global poses (..., 3)."""
-    c0, s0 = math.cos(float(origin[2])), math.sin(float(origin[2]))
-    xr, yr, hr = poses[..., 0], poses[..., 1], poses[..., 2]
-    cr, sr = np.cos(hr), np.sin(hr)
-    x = c0 * xr + (-s0) * yr + origin[0]
-    y = s0 * xr + c0 * yr + origin[1]
-    heading = np.arctan2(s0 * cr + c0 * sr, c0 * cr + (-s0) * sr)
-    return np.stack([x, y, heading], axis=-1)
 
 
 def interpolate_poses(node_times_us: np.ndarray, node_poses: np.ndarray, query_us: np.ndarray) -> np.ndarray:
@@ -85,7 +68,7 @@ def interpolate_poses(node_times_us: np.ndarray, node_poses: np.ndarray, query_u
 
 
 def candidate_poses_to_global_many(ego_poses: np.ndarray, timestamps_us: Sequence[int], candidates: np.ndarray,
-                                   interval_s: float = 0.5) -> np.ndarray:
+                                   interval_s: float = CANDIDATE_SAMPLING.interval_s) -> np.ndarray:
     """:func:`candidate_poses_to_global` of S scenes at once: ego poses (S, 3), timestamps (S,), candidates
     (S, G, K, 3) -> (S, G, 41, 3); element for element the same operations, so the same numbers."""
     candidates = np.asarray(candidates, dtype=np.float64)
@@ -95,12 +78,7 @@ def candidate_poses_to_global_many(ego_poses: np.ndarray, timestamps_us: Sequenc
     # last bit)
     c0 = np.array([math.cos(float(h)) for h in ego[:, 2]])[:, None, None]
     s0 = np.array([math.sin(float(h)) for h in ego[:, 2]])[:, None, None]
-    xr, yr, hr = candidates[..., 0], candidates[..., 1], candidates[..., 2]
-    cr, sr = np.cos(hr), np.sin(hr)
-    x = c0 * xr + (-s0) * yr + ego[:, 0, None, None]
-    y = s0 * xr + c0 * yr + ego[:, 1, None, None]
-    heading = np.arctan2(s0 * cr + c0 * sr, c0 * cr + (-s0) * sr)
-    absolute = np.stack([x, y, heading], axis=-1)  # (S, G, K, 3)
+    absolute = compose(c0, s0, ego[:, 0, None, None], ego[:, 1, None, None], candidates)  # (S, G, K, 3)
     start = np.broadcast_to(ego[:, None, None, :], (num_scenes, num_groups, 1, 3))
     nodes = np.concatenate([start, absolute], axis=2)  # (S, G, K + 1, 3)
     node_times = np.array([[t, *candidate_node_times_us(int(t), num_poses, interval_s)] for t in timestamps_us],
@@ -130,7 +108,7 @@ def _interpolate_rows(node_times_us: np.ndarray, node_poses: np.ndarray, query_u
 
 
 def candidate_poses_to_global(
-    ego_pose: np.ndarray, timestamp_us: int, candidates: np.ndarray, interval_s: float = 0.5
+    ego_pose: np.ndarray, timestamp_us: int, candidates: np.ndarray, interval_s: float = CANDIDATE_SAMPLING.interval_s
 ) -> np.ndarray:
     """Ego-frame candidates (G, K, 3) -> 41 global rear-axle poses (G, 41, 3) at 0.1 s (t0 prepended)."""
     candidates = np.asarray(candidates, dtype=np.float64)
@@ -144,7 +122,8 @@ def candidate_poses_to_global(
     return interpolate_poses(node_times, nodes, sampling_times_us(timestamp_us))
 
 
-def reference_poses_to_steps(timestamp_us: int, poses: np.ndarray, interval_s: float = 0.1) -> np.ndarray:
+def reference_poses_to_steps(timestamp_us: int, poses: np.ndarray,
+                             interval_s: float = SCORING_SAMPLING.interval_s) -> np.ndarray:
     """Global reference poses (N, 3), pose k at ``t0 + k * interval``, -> (41, 3) at the scoring times."""
     poses = np.asarray(poses, dtype=np.float64)
     step_us = int(round(interval_s * 1e6))

@@ -15,9 +15,12 @@ import numpy as np
 
 from .bicycle import BicycleConstants, NumpyOps, bicycle_step
 from .config import PACIFICA, BicycleConfig, TrackerConfig
-from .tracker import AX, HEADING, STEERING, VX, X, Y, YAW_RATE, LQRConstants, TrackingPlan, tracker_step
+from .se2 import STATE_DIM, StateIndex
+from .tracker import LQRConstants, TrackingPlan, tracker_step
 
-STATE_DIM = 11
+# the state columns the tracker and bicycle step carry from one step to the next
+CARRIED = [StateIndex.X, StateIndex.Y, StateIndex.HEADING, StateIndex.VX, StateIndex.AX, StateIndex.STEERING,
+           StateIndex.YAW_RATE]
 SCALAR_BATCH_LIMIT = 20  # batches up to this many proposals run the per-proposal float loop (measured crossover)
 
 
@@ -37,7 +40,7 @@ class ScalarOps:
 
 def _rollout_numpy(init: np.ndarray, plan: TrackingPlan, lqr: LQRConstants, bike: BicycleConstants,
                    out: np.ndarray) -> None:
-    x, y, h, v, a, d, w = (init[:, i].copy() for i in (X, Y, HEADING, VX, AX, STEERING, YAW_RATE))
+    x, y, h, v, a, d, w = (init[:, i].copy() for i in CARRIED)
     refs = list(zip(plan.x, plan.y, plan.heading, plan.sin, plan.cos, plan.v_ref, plan.kappa_sum,
                     plan.kappa_moment, plan.g2, plan.g1, plan.g0))
     for step, ref in enumerate(refs, start=1):
@@ -52,7 +55,7 @@ def _rollout_scalar(init: np.ndarray, plan: TrackingPlan, lqr: LQRConstants, bik
     columns = [plan.x, plan.y, plan.heading, plan.sin, plan.cos, plan.v_ref, plan.kappa_sum, plan.kappa_moment,
                plan.g2, plan.g1, plan.g0]
     per_prop = np.stack(columns, axis=-1).transpose(1, 0, 2).tolist()  # [proposal][step] -> 11 floats
-    start = init[:, [X, Y, HEADING, VX, AX, STEERING, YAW_RATE]].tolist()
+    start = init[:, CARRIED].tolist()
     rows = []
     for refs, (x, y, h, v, a, d, w) in zip(per_prop, start):
         for ref in refs:
@@ -61,7 +64,7 @@ def _rollout_scalar(init: np.ndarray, plan: TrackingPlan, lqr: LQRConstants, bik
                                                                 accel_cmd, rate_cmd)
             w = w_new
             rows.append((x, y, h, v, 0.0, a, 0.0, d, rate, w, alpha))
-    out[:, 1:] = np.array(rows).reshape(init.shape[0], -1, 11)
+    out[:, 1:] = np.array(rows).reshape(init.shape[0], -1, STATE_DIM)
 
 
 @lru_cache(maxsize=16)

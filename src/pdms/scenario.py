@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 import numpy as np
 import shapely
 
-from .config import OBJECT_TYPES
+from .config import CANDIDATE_SAMPLING, OBJECT_TYPES
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import MapIndex, ObjectTable
@@ -39,8 +39,8 @@ FORMAT = "navsim-pdm-scenario"
 FORMAT_VERSION = 1
 FORMAT_VERSION_V2 = 2  # version 1 plus the ``v2`` object (NAVSIM v2 / EPDMS inputs, docs/scenario-format.md)
 NUM_FRAMES = 51  # observation frames at 0.1 s in the interchange format (version 1)
-CANDIDATE_POSES = 8
-CANDIDATE_INTERVAL_S = 0.5
+CANDIDATE_POSES = CANDIDATE_SAMPLING.num_poses  # 8
+CANDIDATE_INTERVAL_S = CANDIDATE_SAMPLING.interval_s  # [s] 0.5
 
 
 class ScenarioError(ValueError):

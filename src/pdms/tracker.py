@@ -31,10 +31,7 @@ from functools import lru_cache
 import numpy as np
 
 from .config import TrackerConfig
-from .interpolation import normalize_angle
-
-# state layout (NAVSIM StateIndex)
-X, Y, HEADING, VX, VY, AX, AY, STEERING, STEERING_RATE, YAW_RATE, YAW_ACCEL = range(11)
+from .se2 import normalize_angle
 
 
 # ------------------------------------------------------------------------------------ profile fits

@@ -20,6 +20,7 @@ import numpy as np
 import shapely
 
 from ..config import PDMSConfig
+from ..se2 import STATE_SE2, StateIndex
 from ..geometry import CENTER, FRONT_LEFT, FRONT_RIGHT, MULTIPLE_LANES, NON_DRIVABLE_AREA, ObjectTable, closed_ring
 from ..geometry import first_hits, overlap_pairs, relative_angle, ring_bounds
 
@@ -41,7 +42,7 @@ def no_at_fault_collisions(
         raise ValueError(f"NC needs {num_t} observation frames, a scene has {int(table.num_frames.min())}")
     frames = (table.frame_offset[scene_of][:, None] + np.arange(num_t)[None, :]).reshape(-1)
     rings = closed_ring(coords).reshape(-1, 5, 2)
-    heading = states[..., 2].reshape(-1)
+    heading = states[..., StateIndex.HEADING].reshape(-1)
     axes = np.stack([np.cos(heading), np.sin(heading)], axis=1)
     foot, rows = overlap_pairs(table, ring_bounds(rings), coords[:, :, CENTER].reshape(-1, 2), axes, frames,
                                lambda idx: rings[idx])
@@ -55,11 +56,11 @@ def no_at_fault_collisions(
     p, t, r = prop[first], step[first], rows[first]
     u = table.uid[r]
     state = states[p, t]
-    ego_stopped = np.hypot(state[:, 3], state[:, 4]) <= cfg.collision_stopped_speed_threshold
+    ego_stopped = np.hypot(state[:, StateIndex.VX], state[:, StateIndex.VY]) <= cfg.collision_stopped_speed_threshold
     track_stopped = ~table.unique_is_agent[u] | (table.unique_speed[u] <= cfg.collision_stopped_speed_threshold)
     polys = table.polygons_of(r)
     centroids = shapely.get_coordinates(shapely.centroid(polys))
-    behind = relative_angle(state[:, :3], centroids) > np.deg2rad(cfg.behind_angle_deg)
+    behind = relative_angle(state[:, STATE_SE2], centroids) > np.deg2rad(cfg.behind_angle_deg)
     bumper = shapely.linestrings(np.stack([coords[p, t, FRONT_LEFT], coords[p, t, FRONT_RIGHT]], axis=1))
     front = shapely.intersects(bumper, polys)
     lateral_at_fault = areas[p, t, MULTIPLE_LANES] | areas[p, t, NON_DRIVABLE_AREA]

@@ -20,7 +20,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.signal import savgol_filter
 
-from ..config import ComfortBounds
+from ..config import PACIFICA, ComfortBounds
+from ..se2 import StateIndex
 
 DECIMALS = 8
 
@@ -44,26 +45,34 @@ def _phase_unwrap(headings: np.ndarray) -> np.ndarray:
     return headings - two_pi * adjust
 
 
+def _delta(num_t: int, interval_s: float) -> float:
+    """The mean time step [s] of num_t steps interval_s apart, as the filters' ``delta``."""
+    return float(np.diff(np.arange(num_t).astype(np.float64) * interval_s).mean())
+
+
+def _rear_axle_acceleration(states: np.ndarray) -> np.ndarray:
+    """(P, T) magnitude of the rear-axle acceleration of states (P, T, 11)."""
+    return np.hypot(states[..., StateIndex.AX], states[..., StateIndex.AY])
+
+
 def comfort_values(states: np.ndarray, interval_s: float = 0.1) -> dict[str, np.ndarray]:
     """The six filtered signals (P, T) of states (P, T, 11)."""
     num_t = states.shape[1]
-    delta = float(np.diff(np.arange(num_t, dtype=np.float64) * interval_s).mean())
-    ax, ay = states[..., 5], states[..., 6]
-    heading = _phase_unwrap(states[..., 2])
+    delta = _delta(num_t, interval_s)
+    ax, ay = states[..., StateIndex.AX], states[..., StateIndex.AY]
+    heading = _phase_unwrap(states[..., StateIndex.HEADING])
     return {
         "lon_acceleration": _filter(ax, num_t, 2),
         "lat_acceleration": _filter(ay, num_t, 2),
-        "jerk": _filter(_filter(np.hypot(ax, ay), 8, 2), num_t, 2, deriv=1, delta=delta),
+        "jerk": _filter(_filter(_rear_axle_acceleration(states), 8, 2), num_t, 2, deriv=1, delta=delta),
         "lon_jerk": _filter(_filter(ax, 8, 2), num_t, 2, deriv=1, delta=delta),
         "yaw_acceleration": _filter(heading, 5, 3, deriv=2, delta=delta),
         "yaw_rate": _filter(heading, 5, 2, deriv=1, delta=delta),
     }
 
 
-def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), interval_s: float = 0.1) -> np.ndarray:
-    """(P, 6) bool: lon. acc, lat. acc, jerk, lon. jerk, yaw acc, yaw rate within bounds at every step."""
-    v = comfort_values(states, interval_s)
-
+def _within_bounds(v: dict[str, np.ndarray], bounds: ComfortBounds) -> np.ndarray:
+    """(P, 6) bool: each of the six signals (v1.1 or v2.2) strictly within its bounds at every step."""
     def within(x: np.ndarray, low: float, high: float) -> np.ndarray:
         return ((x > low) & (x < high)).all(axis=-1)
 
@@ -78,6 +87,11 @@ def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), i
         ],
         axis=-1,
     )
+
+
+def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), interval_s: float = 0.1) -> np.ndarray:
+    """(P, 6) bool: lon. acc, lat. acc, jerk, lon. jerk, yaw acc, yaw rate within bounds at every step."""
+    return _within_bounds(comfort_values(states, interval_s), bounds)
 
 
 # ------------------------------------------------------------------------------------------ NAVSIM v2.2
@@ -97,14 +111,8 @@ def comfort_terms(states: np.ndarray, bounds: ComfortBounds = ComfortBounds(), i
 
 
 def _center_ax(states: np.ndarray) -> np.ndarray:
-    from ..config import PACIFICA
-
     d = PACIFICA.rear_axle_to_center
-    return states[..., 5] + d * states[..., 9] ** 2 + d * states[..., 10]
-
-
-def _delta(num_t: int, interval_s: float) -> float:
-    return float(np.diff(np.arange(num_t).astype(np.float64) * interval_s).mean())
+    return states[..., StateIndex.AX] + d * states[..., StateIndex.YAW_RATE] ** 2 + d * states[..., StateIndex.YAW_ACCEL]
 
 
 def comfort_values_v2(states: np.ndarray, interval_s: float = 0.1) -> dict[str, np.ndarray]:
@@ -112,11 +120,11 @@ def comfort_values_v2(states: np.ndarray, interval_s: float = 0.1) -> dict[str, 
     num_t = states.shape[1]
     delta = _delta(num_t, interval_s)
     ax_c = _center_ax(states)
-    heading = _phase_unwrap(states[..., 2])
+    heading = _phase_unwrap(states[..., StateIndex.HEADING])
     return {
         "lon_acceleration": _filter(ax_c, 8, 2),
-        "lat_acceleration": _filter(states[..., 6], 8, 2),
-        "jerk": _filter(_filter(np.hypot(states[..., 5], states[..., 6]), 8, 2), 15, 2, deriv=1, delta=delta),
+        "lat_acceleration": _filter(states[..., StateIndex.AY], 8, 2),
+        "jerk": _filter(_filter(_rear_axle_acceleration(states), 8, 2), 15, 2, deriv=1, delta=delta),
         "lon_jerk": _filter(_filter(ax_c, 8, 2), 15, 2, deriv=1, delta=delta),
         "yaw_acceleration": _filter(heading, 5, 3, deriv=2, delta=delta),
         "yaw_rate": _filter(heading, 5, 2, deriv=1, delta=delta),
@@ -129,23 +137,6 @@ def comfort_terms_v2(states: np.ndarray, bounds: ComfortBounds = ComfortBounds()
     return _within_bounds(comfort_values_v2(states, interval_s), bounds)
 
 
-def _within_bounds(v: dict[str, np.ndarray], bounds: ComfortBounds) -> np.ndarray:
-    def within(x: np.ndarray, low: float, high: float) -> np.ndarray:
-        return ((x > low) & (x < high)).all(axis=-1)
-
-    return np.stack(
-        [
-            within(v["lon_acceleration"], bounds.min_lon_accel, bounds.max_lon_accel),
-            within(v["lat_acceleration"], -bounds.max_abs_lat_accel, bounds.max_abs_lat_accel),
-            within(v["jerk"], -bounds.max_abs_mag_jerk, bounds.max_abs_mag_jerk),
-            within(v["lon_jerk"], -bounds.max_abs_lon_jerk, bounds.max_abs_lon_jerk),
-            within(v["yaw_acceleration"], -bounds.max_abs_yaw_accel, bounds.max_abs_yaw_accel),
-            within(v["yaw_rate"], -bounds.max_abs_yaw_rate, bounds.max_abs_yaw_rate),
-        ],
-        axis=-1,
-    )
-
-
 EXTENDED_COMFORT_TERMS = ("acceleration", "jerk", "yaw_rate", "yaw_accel")
 
 
@@ -155,8 +146,8 @@ def extended_comfort_rms(current: np.ndarray, previous: np.ndarray, interval_s: 
     delta = _delta(num_t, interval_s)
 
     def features(states: np.ndarray) -> list[np.ndarray]:
-        acc = _filter(np.hypot(states[..., 5], states[..., 6]), 8, 2)
-        heading = _phase_unwrap(states[..., 2])
+        acc = _filter(_rear_axle_acceleration(states), 8, 2)
+        heading = _phase_unwrap(states[..., StateIndex.HEADING])
         return [acc, _filter(acc, 15, 2, deriv=1, delta=delta), _filter(heading, 5, 2, deriv=1, delta=delta),
                 _filter(heading, 5, 2, deriv=2, delta=delta)]
 

@@ -17,6 +17,7 @@ import numpy as np
 import shapely
 
 from ..config import PDMSConfig
+from ..se2 import STATE_SE2, StateIndex
 from ..geometry import CENTER, MULTIPLE_LANES, NON_DRIVABLE_AREA, ObjectTable, closed_ring
 from ..geometry import first_hits, overlap_pairs, relative_angle, ring_bounds
 
@@ -41,8 +42,8 @@ def time_to_collision_within_bound(
     scores = np.ones(num_p)
     steps = np.full(num_p, np.inf)
 
-    speeds = np.hypot(states[..., 3], states[..., 4])  # (P, T)
-    heading = states[..., 2]
+    speeds = np.hypot(states[..., StateIndex.VX], states[..., StateIndex.VY])  # (P, T)
+    heading = states[..., StateIndex.HEADING]
     dxy = np.stack([np.cos(heading) * speeds, np.sin(heading) * speeds], axis=-1)  # (P, T, 2)
     shifts = future.astype(np.float64) * cfg.interval_s  # (F,) [s]
 
@@ -71,7 +72,7 @@ def time_to_collision_within_bound(
     first = first_hits(p, table.uid[rows], t * num_f + proj)
     p, t, r = p[first], t[first], rows[first]
 
-    rear_axle = states[p, t, :3]
+    rear_axle = states[p, t, STATE_SE2]
     centroids = shapely.get_coordinates(shapely.centroid(table.polygons_of(r)))
     angle = relative_angle(rear_axle, centroids)
     ahead = angle < np.deg2rad(cfg.ahead_angle_deg)
