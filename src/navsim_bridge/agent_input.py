@@ -23,7 +23,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .logs import Frame, absolute_to_relative, frames_ego_poses
+from pdms.se2 import absolute_to_relative
+
+from .logs import Frame, frames_ego_poses
 
 CAMERA_FIELDS: tuple[str, ...] = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
 
@@ -141,7 +143,7 @@ def build_ego_statuses(history: Sequence[Frame], float32_poses: bool = True) -> 
 
     ``float32_poses=True`` reproduces the ego statuses of ``AgentInput.from_scene_dict_list`` (the evaluation
     path): global poses as in :func:`~navsim_bridge.logs.frame_ego_pose` (pyquaternion's yaw), made relative to
-    the current one by :func:`~navsim_bridge.logs.absolute_to_relative` (``convert_absolute_to_relative_se2_array``),
+    the current one by :func:`~pdms.se2.absolute_to_relative` (``convert_absolute_to_relative_se2_array``),
     each row then ``np.array(row, dtype=np.float32)``; velocity / acceleration ``np.array(ego_dynamic_state[:2]``
     / ``[2:], dtype=np.float32)`` of the stored values. ``float32_poses=False`` gives ``Scene.get_agent_input``'s
     float64 rows of ``get_history_trajectory`` instead (same arithmetic, no cast).

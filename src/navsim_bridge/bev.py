@@ -23,31 +23,15 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-EGO_FRONT = 4.049  # [m] rear axle -> front bumper (Chrysler Pacifica)
-EGO_REAR = 1.127  # [m] rear axle -> rear bumper
-EGO_WIDTH = 2.297  # [m]
+from pdms.config import PACIFICA
+from pdms.se2 import global_to_local as to_ego
+
 DRIVABLE_TYPES = ("ROADBLOCK", "INTERSECTION", "CARPARK_AREA", "DRIVABLE_AREA")
 LANE_TYPES = ("LANE", "LANE_CONNECTOR")
 AGENT_COLORS = {"vehicle": "#1f5fbf", "pedestrian": "#e08a00", "bicycle": "#e08a00"}
 STATIC_COLOR = "#555555"
 STEPS_PER_S = 10  # observation and simulation run at 10 Hz
 SCORE_LABELS = (("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("C", "comfort"), ("EP", "ep"), ("PDMS", "score"))
-
-
-def to_ego(xy: np.ndarray, ego_pose: Sequence[float]) -> np.ndarray:
-    """Global points (..., 2) -> ego frame (x forward, y left)."""
-    x0, y0, h0 = (float(v) for v in ego_pose)
-    c, s = math.cos(h0), math.sin(h0)
-    d = np.asarray(xy, dtype=np.float64) - np.array([x0, y0])
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def ego_to_global(poses: np.ndarray, ego_pose: Sequence[float]) -> np.ndarray:
-    """Ego-frame poses (N, 3) -> global poses (N, 3)."""
-    x0, y0, h0 = (float(v) for v in ego_pose)
-    c, s = math.cos(h0), math.sin(h0)
-    p = np.asarray(poses, dtype=np.float64)
-    return np.stack([x0 + c * p[:, 0] - s * p[:, 1], y0 + s * p[:, 0] + c * p[:, 1], p[:, 2] + h0], axis=-1)
 
 
 def box_corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, front: np.ndarray | float,
@@ -152,7 +136,8 @@ def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: 
         sim_page = _page(to_ego(sim[:, :2], ego))
         ax.plot(sim_page[:, 0], sim_page[:, 1], color="#c0392b", lw=1.0, alpha=0.7, zorder=8)
         steps = np.arange(5, len(sim), 5)
-        corners = box_corners(sim[steps, 0], sim[steps, 1], sim[steps, 2], EGO_FRONT, EGO_REAR, EGO_WIDTH / 2)
+        corners = box_corners(sim[steps, 0], sim[steps, 1], sim[steps, 2], PACIFICA.front_length,
+                              PACIFICA.rear_length, PACIFICA.half_width)
         for i, c in enumerate(corners):
             ax.add_patch(PolygonPatch(_page(to_ego(c, ego)), closed=True, facecolor="none", edgecolor="#c0392b",
                                       lw=0.8, alpha=0.35 + 0.6 * (i + 1) / len(corners), zorder=8,
@@ -160,7 +145,7 @@ def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: 
         view_points.append(sim_page)
     cand = _page(np.asarray(candidate, dtype=np.float64)[:, :2])
     ax.plot(cand[:, 0], cand[:, 1], "o-", color="#e74c3c", ms=4, lw=1.2, zorder=9, label="agent poses")
-    ego_box = _page(box_corners(0.0, 0.0, 0.0, EGO_FRONT, EGO_REAR, EGO_WIDTH / 2)[0])
+    ego_box = _page(box_corners(0.0, 0.0, 0.0, PACIFICA.front_length, PACIFICA.rear_length, PACIFICA.half_width)[0])
     ax.add_patch(PolygonPatch(ego_box, closed=True, facecolor="white", edgecolor="black", lw=1.5, zorder=10))
 
     x0, x1, y0, y1 = _view_box(view_points + [ego_box])

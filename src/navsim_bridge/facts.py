@@ -37,17 +37,20 @@ from typing import Any
 import numpy as np
 import shapely
 
+from pdms.config import PACIFICA
+from pdms.se2 import normalize_angle
+
 from .cache.centerline import Path, centerline_poses, starting_lane
 from .cache.drivable import build_drivable_map
 from .cache.pdm_closed import ego_centre, ego_footprint
 from .cache.roadmap import LANE_CONNECTOR, RoadMap
 from .cache.route import correct_route, load_route, route_lane_ids
-from .logs import frame_ego_pose, frame_objects_global, normalize_angle
+from .logs import frame_ego_pose, frame_objects_global
 from .scenes import SceneWindow
 
 __all__ = ["SceneFacts", "scene_facts", "EGO_REAR_TO_FRONT"]
 
-EGO_REAR_TO_FRONT = 4.049  # [m] nuPlan Pacifica rear axle -> front bumper
+EGO_REAR_TO_FRONT = PACIFICA.front_length  # [m] rear axle -> front bumper
 PATH_HALF_WIDTH = 1.2  # [m] half width of the ego's corridor along the route path (plus the object's half width)
 OBJECT_RANGE = 60.0  # [m] farthest gap of a lead vehicle / stopped object
 JUNCTION_RANGE = 60.0  # [m] farthest junction entry reported

@@ -6,7 +6,8 @@ file, frame index and key in the message, instead of deep inside metric caching.
 
 Geometry conventions (NAVSIM / nuPlan): a pose is ``(x, y, heading)``; the global frame is the map's UTM frame;
 a frame's ego pose is its rear axle: ``ego2global_translation[:2]`` and the yaw of the quaternion
-``ego2global_rotation`` (w, x, y, z; normalised first, as pyquaternion does).
+``ego2global_rotation`` (w, x, y, z; normalised first, as pyquaternion does). The SE(2) maths is
+:mod:`pdms.se2`.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from pdms import safe_pickle
+from pdms.se2 import local_to_global, rotate
 
 Frame = dict[str, Any]
 
@@ -153,11 +155,6 @@ def _validate_annotations(anns: Any, where: str) -> None:
 # Geometry
 
 
-def normalize_angle(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap to [-pi, pi] via atan2 (NAVSIM's ``normalize_angle``)."""
-    return np.arctan2(np.sin(angle), np.cos(angle))
-
-
 def quaternion_yaw(q: Sequence[float]) -> np.float64:
     """Yaw of a (w, x, y, z) quaternion, bit for bit what NAVSIM reads: ``Quaternion(*q).yaw_pitch_roll[0]``.
 
@@ -193,38 +190,6 @@ def frames_ego_poses(frames: Sequence[Frame]) -> np.ndarray:
     if not frames:
         return np.zeros((0, 3))
     return np.array([frame_ego_pose(f) for f in frames], dtype=np.float64)
-
-
-def absolute_to_relative(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Express global poses ``(N, 3)`` in the frame of ``origin`` (3,); heading wrapped to [-pi, pi].
-
-    Bit for bit NAVSIM v1.1's ``convert_absolute_to_relative_se2_array(StateSE2(*origin), poses)``: the same
-    numpy operations on the same array layouts, in the same order. The rotation is a matrix product
-    ``(N, 2) @ (2, 2)`` as there: numpy hands it to BLAS, whose kernels may fuse multiply-adds, so writing it out
-    as ``cos * dx + sin * dy`` would differ from NAVSIM in the last bit. Same numpy and BLAS, same bits.
-    """
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[-1] != 3:
-        raise ValueError(f"poses must be (N, 3) x, y, heading, got shape {poses.shape}")
-    origin_x, origin_y, origin_heading = origin[0], origin[1], origin[2]
-    theta = -origin_heading
-    origin_array = np.array([[origin_x, origin_y, origin_heading]], dtype=np.float64)  # (1, 3)
-    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])  # (2, 2)
-    relative = poses - origin_array  # (N, 3), a new C-contiguous array
-    relative[..., :2] = relative[..., :2] @ rotation.T
-    relative[:, 2] = normalize_angle(relative[:, 2])
-    return relative
-
-
-def relative_to_absolute(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`absolute_to_relative` (SE2 composition ``T_origin * T_rel``, heading not wrapped)."""
-    poses = np.asarray(poses, dtype=np.float64)
-    cos, sin = np.cos(origin[2]), np.sin(origin[2])
-    out = np.empty_like(poses)
-    out[..., 0] = origin[0] + cos * poses[..., 0] - sin * poses[..., 1]
-    out[..., 1] = origin[1] + sin * poses[..., 0] + cos * poses[..., 1]
-    out[..., 2] = origin[2] + poses[..., 2]
-    return out
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -295,15 +260,10 @@ def frame_objects_global(frame: Frame) -> GlobalObjects:
             track_tokens=[anns.track_tokens[i] for i in order],
         )
     ego = frame_ego_pose(frame)
-    cos, sin = np.cos(ego[2]), np.sin(ego[2])
     local = anns.boxes
-    poses = np.empty((len(anns), 3))
-    poses[:, 0] = cos * local[:, 0] - sin * local[:, 1] + ego[0]
-    poses[:, 1] = sin * local[:, 0] + cos * local[:, 1] + ego[1]
-    poses[:, 2] = normalize_angle(local[:, 6] + ego[2])
+    poses = local_to_global(local[:, [0, 1, 6]], ego).reshape(len(anns), 3)  # x, y, yaw of each box
     is_agent = np.array([name in AGENT_NAMES for name in anns.names], dtype=bool)
-    vx, vy = anns.velocity_3d[:, 0], anns.velocity_3d[:, 1]
-    velocities = np.stack([cos * vx - sin * vy, sin * vx + cos * vy], axis=-1) * is_agent[:, None]
+    velocities = rotate(anns.velocity_3d[:, :2], ego[2]) * is_agent[:, None]
     return GlobalObjects(
         track_tokens=anns.track_tokens,
         names=anns.names,

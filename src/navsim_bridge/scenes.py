@@ -23,7 +23,9 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import yaml
 
-from .logs import Frame, absolute_to_relative, frames_ego_poses, list_log_files, load_log
+from pdms.se2 import absolute_to_relative
+
+from .logs import Frame, frames_ego_poses, list_log_files, load_log
 
 SPLIT_KEYS = frozenset({"data_split", "defaults", "name", "scene_filter"})  # a split file's own keys
 NAVSIM_SPLIT_SUBDIR = Path("navsim/planning/script/config/common/train_test_split")

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from navsim_bridge.bev import box_corners, ego_to_global, render_bev, score_title, to_ego
+from navsim_bridge.bev import box_corners, render_bev, score_title, to_ego
 
 
 def _scenario():
@@ -25,8 +25,6 @@ def _scenario():
 def test_frames_and_boxes():
     ego = np.array([10.0, 5.0, math.pi / 2])
     np.testing.assert_allclose(to_ego(np.array([10.0, 7.0]), ego), [2.0, 0.0], atol=1e-12)
-    poses = np.array([[2.0, 1.0, 0.3]])
-    np.testing.assert_allclose(ego_to_global(poses, ego), [[9.0, 7.0, 0.3 + math.pi / 2]], atol=1e-12)
     corners = box_corners(0.0, 0.0, 0.0, 4.0, 1.0, 1.0)[0]
     np.testing.assert_allclose(corners, [[4, 1], [-1, 1], [-1, -1], [4, -1]])
     assert score_title({"nc": 1, "dac": 0, "score": 0.5}) == "NC 1.00 · DAC 0.00 · PDMS 0.50"

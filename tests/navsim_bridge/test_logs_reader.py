@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from navsim_bridge.logs import (
-    LogFormatError, absolute_to_relative, frame_ego_pose, frame_objects_global, list_log_files, load_log,
-    quaternion_yaw, relative_to_absolute,
+    LogFormatError, frame_ego_pose, frame_objects_global, list_log_files, load_log, quaternion_yaw,
 )
 from pdms.safe_pickle import dump_portable
 from pickle_digest import digest
@@ -25,16 +24,6 @@ def test_quaternion_yaw_normalises_like_pyquaternion():
     yaw = 2.5
     q = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]) * 3.0  # not unit
     assert quaternion_yaw(q) == pytest.approx(yaw)
-
-
-def test_se2_relative_absolute_inverse():
-    origin = np.array([10.0, -3.0, 0.7])
-    poses = np.array([[12.0, 1.0, 3.0], [-4.0, 2.0, -2.9]])
-    rel = absolute_to_relative(origin, poses)
-    back = relative_to_absolute(origin, rel)
-    np.testing.assert_allclose(back[:, :2], poses[:, :2], atol=1e-12)
-    np.testing.assert_allclose(np.cos(back[:, 2]), np.cos(poses[:, 2]), atol=1e-12)
-    assert np.all(np.abs(rel[:, 2]) <= np.pi)
 
 
 def test_objects_to_global_rotate_by_ego_yaw(frame_factory):

@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 import shapely
 
-from navsim_bridge.geometry_utils import (
-    global_to_local, local_to_global, quaternion_to_rotation_matrix, quaternion_to_yaw, yaw_to_quaternion,
-)
+from navsim_bridge.geometry_utils import yaw_to_quaternion
+from navsim_bridge.logs import quaternion_yaw
 from navsim_bridge.maps import MapBuilder
 from navsim_bridge.synth.frames import FrameOptions, camera_rig, driving_command
 from navsim_bridge.synth.layouts import build_intersection
@@ -16,20 +15,13 @@ from navsim_bridge.synth.render import BoxItem, SceneRenderer
 from navsim_bridge.synth.traffic import (
     EGO_REAR_TO_FRONT, EGO_SIZE, Actor, DriverParams, LightSchedule, boxes_overlap, simulate, stop_positions,
 )
+from pdms.se2 import local_to_global
 
 
-def test_se2_and_quaternion_helpers():
+def test_yaw_to_quaternion_reads_back_as_navsim_reads_it():
     yaw = np.array([-3.0, -0.4, 0.0, 1.2, 3.1])
     q = yaw_to_quaternion(yaw)
-    np.testing.assert_allclose(quaternion_to_yaw(q), yaw, atol=1e-12)
-    R = quaternion_to_rotation_matrix(q)
-    np.testing.assert_allclose(R[:, 0, 0], np.cos(yaw), atol=1e-12)
-    np.testing.assert_allclose(R[:, 1, 0], np.sin(yaw), atol=1e-12)
-    origin = np.array([664000.0, 3997000.0, 0.7])
-    poses = np.array([[664010.0, 3997003.0, 1.0], [663990.0, 3996990.0, -2.5]])
-    np.testing.assert_allclose(local_to_global(global_to_local(poses, origin), origin)[:, :2], poses[:, :2])
-    ahead = local_to_global(np.array([[10.0, 0.0, 0.0]]), origin)[0]
-    np.testing.assert_allclose(ahead[:2], origin[:2] + 10 * np.array([np.cos(0.7), np.sin(0.7)]))
+    np.testing.assert_allclose([quaternion_yaw(x) for x in q], yaw, atol=1e-12)
 
 
 def test_box_overlap_matches_shapely():

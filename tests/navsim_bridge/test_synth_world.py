@@ -12,7 +12,7 @@ import shapely.affinity
 import yaml
 from PIL import Image
 
-from navsim_bridge.geometry_utils import quaternion_to_yaw
+from navsim_bridge.logs import quaternion_yaw
 from navsim_bridge.maps import CITIES, MapLayer, load_map
 from navsim_bridge.synth import FrameOptions, WorldConfig, cli_synth, write_world
 
@@ -38,7 +38,7 @@ def world(tmp_path_factory):
 def _ego_box(frame) -> shapely.Polygon:
     """The ego footprint (global frame) from the logged rear-axle pose."""
     x, y = frame["ego2global_translation"][:2]
-    yaw = float(quaternion_to_yaw(frame["ego2global_rotation"]))
+    yaw = float(quaternion_yaw(frame["ego2global_rotation"]))
     c = np.array([x, y]) + REAR_TO_CENTER * np.array([np.cos(yaw), np.sin(yaw)])
     base = shapely.box(-EGO_LENGTH / 2, -EGO_WIDTH / 2, EGO_LENGTH / 2, EGO_WIDTH / 2)
     return shapely.affinity.translate(shapely.affinity.rotate(base, yaw, origin=(0, 0), use_radians=True), c[0], c[1])
@@ -111,7 +111,7 @@ def test_ego_stays_on_drivable_area_and_never_overlaps(world):
             ego = _ego_box(f)
             corners = np.asarray(ego.exterior.coords)[:4]
             assert shapely.contains_xy(drivable, corners[:, 0], corners[:, 1]).all(), (stem, f["token"])
-            yaw = float(quaternion_to_yaw(f["ego2global_rotation"]))
+            yaw = float(quaternion_yaw(f["ego2global_rotation"]))
             ex, ey = f["ego2global_translation"][:2]
             on = [l for l in route_lanes if l.polygon.contains(shapely.Point(ex, ey))]
             assert on, (stem, f["token"], "ego rear axle on no route lane")
@@ -201,7 +201,7 @@ def test_velocities_agree_with_the_motion(world):
     _, _, logs = world
     for stem, (_, frames) in logs.items():
         xy = np.array([f["ego2global_translation"][:2] for f in frames])
-        yaw = np.unwrap([float(quaternion_to_yaw(f["ego2global_rotation"])) for f in frames])
+        yaw = np.unwrap([float(quaternion_yaw(f["ego2global_rotation"])) for f in frames])
         v = np.array([f["ego_dynamic_state"][0] for f in frames])
         moved = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.5
         assert np.abs(moved - 0.5 * (v[1:] + v[:-1])).max() < 0.3, stem
@@ -209,7 +209,7 @@ def test_velocities_agree_with_the_motion(world):
         # boxes: global displacement of each track vs its logged velocity (rotated back to the global frame)
         for a, b, ya in zip(frames[:-1], frames[1:], yaw[:-1]):
             ia = {t: k for k, t in enumerate(a["anns"]["track_tokens"])}
-            yb = float(quaternion_to_yaw(b["ego2global_rotation"]))
+            yb = float(quaternion_yaw(b["ego2global_rotation"]))
             for k, t in enumerate(b["anns"]["track_tokens"]):
                 if t not in ia:
                     continue

@@ -18,7 +18,8 @@ from typing import Sequence
 import numpy as np
 import shapely
 
-from ..logs import normalize_angle
+from pdms.se2 import normalize_angle
+
 from .roadmap import MapLane, RoadMap
 
 SEARCH_DEPTH = 30  # route blocks considered by the centerline search

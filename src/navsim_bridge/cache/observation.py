@@ -29,7 +29,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..logs import AGENT_NAMES, TYPE_ORDER, Frame, frame_objects_global, normalize_angle
+from pdms.se2 import normalize_angle
+
+from ..logs import AGENT_NAMES, TYPE_ORDER, Frame, frame_objects_global
 
 HORIZON_S = 5.0  # v1.1 observation horizon
 RESOLUTION_S = 0.5  # annotation spacing

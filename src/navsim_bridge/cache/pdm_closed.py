@@ -38,8 +38,9 @@ import numpy as np
 import shapely
 
 from pdms.config import PACIFICA
+from pdms.se2 import normalize_angle
 
-from ..logs import AGENT_NAMES, GlobalObjects, normalize_angle
+from ..logs import AGENT_NAMES, GlobalObjects
 from .centerline import Path
 
 RED_LIGHT_PREFIX = "red_light"

@@ -27,7 +27,8 @@ from typing import Sequence
 import numpy as np
 import shapely
 
-from ..logs import normalize_angle
+from pdms.se2 import normalize_angle
+
 from .roadmap import BLOCK_LAYERS, ROADBLOCK_CONNECTOR, MapBlock, RoadMap
 
 HEADING_ERROR_THRESHOLD = np.pi / 4  # rad

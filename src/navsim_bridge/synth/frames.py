@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ..geometry_utils import global_to_local, rotate, rotation_matrix_z, wrap_angle, yaw_to_quaternion
+from pdms.se2 import global_to_local, principal_value, rotate
+
+from ..geometry_utils import rotation_matrix_z, yaw_to_quaternion
 from .render import BoxItem, PinholeCamera, SceneRenderer, front_camera
 from .scenario import LogPlan, token_hex
 from .traffic import EGO_REAR_TO_CENTER
@@ -179,7 +181,7 @@ def _annotations(plan: LogPlan, k: int, ego_pose: np.ndarray, log_name: str, fra
             continue
         local = global_to_local(st[None, :3], ego_pose)[0]
         l, w, h = a.size
-        boxes.append([local[0], local[1], h / 2.0, l, w, h, wrap_angle(local[2])])
+        boxes.append([local[0], local[1], h / 2.0, l, w, h, principal_value(local[2])])
         names.append(a.kind)
         v = rotate(st[3:5], -ego_pose[2])
         vels.append([v[0], v[1], 0.0])

@@ -20,8 +20,9 @@ import shapely
 import shapely.ops
 from shapely.geometry import LineString, Polygon
 
+from pdms.se2 import principal_value, rotate
+
 from ..maps.builder import STOP_LINE_TRAFFIC_LIGHT, MapBuilder
-from ..geometry_utils import rotate, wrap_angle
 from .paths import RoutePath
 
 __all__ = ["Layout", "Approach", "build_corridor", "build_intersection", "LANE_WIDTH", "STOP_LINE_OFFSET"]
@@ -267,7 +268,7 @@ def build_intersection(builder: MapBuilder, placement: tuple[float, float, float
                                           rotate(u_loc, th), stop))
         # signal head across the junction, on the driver's right, facing the approach
         head = layout.to_global((-u_loc * (H + 1.0) + n_loc * (n_lanes * LANE_WIDTH + 1.5))[None])[0]
-        layout.signal_heads.append((np.array([head[0], head[1], 5.0]), float(wrap_angle(th + phi)), a))
+        layout.signal_heads.append((np.array([head[0], head[1], 5.0]), float(principal_value(th + phi)), a))
     corner_walks = []
     for sx in (-1, 1):
         for sy in (-1, 1):
@@ -277,7 +278,7 @@ def build_intersection(builder: MapBuilder, placement: tuple[float, float, float
         for out in layout.approaches:
             if out.arm == app.arm:
                 continue
-            turn_angle = wrap_angle(np.arctan2(out.u[1], out.u[0]) - np.arctan2(-app.u[1], -app.u[0]))
+            turn_angle = principal_value(np.arctan2(out.u[1], out.u[0]) - np.arctan2(-app.u[1], -app.u[0]))
             turn = "straight" if abs(turn_angle) < 0.3 else ("left" if turn_angle > 0 else "right")
             if turn == "straight":
                 pairs = list(zip(app.in_lanes, out.out_lanes))

@@ -21,7 +21,7 @@ import shapely
 from PIL import Image, ImageDraw
 from shapely.geometry import Polygon
 
-from ..geometry_utils import rotate
+from pdms.se2 import rotate
 
 __all__ = ["PinholeCamera", "SceneRenderer", "BoxItem", "front_camera"]
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pdms.config import PACIFICA
+
 from .layouts import STOP_LINE_OFFSET
 from .paths import RoutePath
 
@@ -24,9 +26,9 @@ __all__ = ["DriverParams", "Actor", "LightSchedule", "simulate", "EGO_SIZE", "EG
            "EGO_REAR_TO_FRONT", "boxes_overlap"]
 
 DT = 0.1                  # s, simulation step
-EGO_SIZE = (5.176, 2.297, 1.777)   # nuPlan Pacifica length, width, height (m)
-EGO_REAR_TO_CENTER = 1.461         # m, rear axle -> box centre
-EGO_REAR_TO_FRONT = 4.049          # m, rear axle -> front bumper
+EGO_SIZE = (PACIFICA.length, PACIFICA.width, PACIFICA.height)  # m: 5.176, 2.297, 1.777
+EGO_REAR_TO_CENTER = PACIFICA.rear_axle_to_center  # m, rear axle -> box centre (1.461)
+EGO_REAR_TO_FRONT = PACIFICA.front_length  # m, rear axle -> front bumper (4.049)
 
 
 @dataclass(frozen=True)
