@@ -15,11 +15,12 @@ Privileged agents have `requires_scene = True`. Under NAVSIM the scene is NAVSIM
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+
+from pdms.se2 import global_to_local, normalize_angle
 
 from .checkpoint import load_checkpoint, load_trainable_weights, save_checkpoint, trainable_state_dict
 from .distributed import check_device
@@ -237,7 +238,7 @@ def pdm_reference_to_ego(reference_global: np.ndarray, ego_pose: np.ndarray,
     """Sample global PDM-Closed poses (N, 3) at t = 0.5 ... 4.0 s and express them in the ego frame (8, 3).
 
     Times beyond the last pose repeat it (as the scorer clamps). Heading is relative to the ego heading,
-    wrapped to (-pi, pi].
+    wrapped to [-pi, pi] (NAVSIM ``normalize_angle``).
     """
     reference_global = np.asarray(reference_global, dtype=np.float64)
     if reference_global.ndim != 2 or reference_global.shape[1] != 3 or len(reference_global) < 2:
@@ -245,11 +246,7 @@ def pdm_reference_to_ego(reference_global: np.ndarray, ego_pose: np.ndarray,
     stride = POSE_INTERVAL_S / reference_interval_s
     idx = np.minimum(np.rint(stride * np.arange(1, NUM_POSES + 1)).astype(int), len(reference_global) - 1)
     picked = reference_global[idx]  # (8, 3)
-    x0, y0, h0 = (float(v) for v in ego_pose)
-    c, s = math.cos(h0), math.sin(h0)
-    dx, dy = picked[:, 0] - x0, picked[:, 1] - y0
-    local = np.stack([c * dx + s * dy, -s * dx + c * dy, np.angle(np.exp(1j * (picked[:, 2] - h0)))], axis=-1)
-    return local.astype(np.float32)
+    return global_to_local(picked, ego_pose, wrap=normalize_angle).astype(np.float32)
 
 
 class PDMClosedAgent(AbstractAgent):

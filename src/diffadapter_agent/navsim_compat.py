@@ -18,9 +18,11 @@ from typing import Any, Dict, List, Union
 import numpy as np
 import torch
 
+from pdms.config import CANDIDATE_SAMPLING
+
 NUM_HISTORY_FRAMES = 4  # t = -1.5, -1.0, -0.5, 0.0 s; index 3 is the current frame
-NUM_POSES = 8  # output poses at 0.5 s spacing: t = 0.5 ... 4.0 s
-POSE_INTERVAL_S = 0.5  # [s]
+NUM_POSES = CANDIDATE_SAMPLING.num_poses  # 8 output poses at 0.5 s spacing: t = 0.5 ... 4.0 s
+POSE_INTERVAL_S = CANDIDATE_SAMPLING.interval_s  # [s]
 
 try:  # pragma: no cover - runs where navsim + nuplan-devkit are installed (test_navsim_real.py)
     from navsim.agents.abstract_agent import AbstractAgent as _NavsimAbstractAgent

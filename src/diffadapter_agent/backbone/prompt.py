@@ -31,6 +31,8 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from pdms.se2 import global_to_local
+
 COMMANDS = ("turn left", "go straight", "turn right", "unknown")
 HISTORY_DT = 0.5  # [s] NAVSIM history spacing (2 Hz)
 SYSTEM_PROMPT = "You are a driving assistant that plans safe and accurate trajectories."
@@ -67,15 +69,6 @@ def _vec(obj: Any, name: str, size: int) -> np.ndarray:
     return value
 
 
-def to_current_frame(poses: np.ndarray) -> np.ndarray:
-    """Global poses (T, 3) -> the frame of the last one (x forward, y left, heading wrapped to [-pi, pi))."""
-    origin = poses[-1]
-    cos, sin = np.cos(origin[2]), np.sin(origin[2])
-    dx, dy = poses[:, 0] - origin[0], poses[:, 1] - origin[1]
-    heading = (poses[:, 2] - origin[2] + np.pi) % (2 * np.pi) - np.pi
-    return np.stack([cos * dx + sin * dy, -sin * dx + cos * dy, heading], axis=1)
-
-
 def sample_from_agent_input(agent_input: Any) -> PlanningSample:
     """A `PlanningSample` from an AgentInput-like object (NAVSIM field names).
 
@@ -92,7 +85,7 @@ def sample_from_agent_input(agent_input: Any) -> PlanningSample:
         raise ValueError("agent input: ego_statuses is empty")
     poses = np.stack([_vec(s, "ego_pose", 3) for s in statuses])
     if getattr(statuses[-1], "in_global_frame", False):
-        poses = to_current_frame(poses)
+        poses = global_to_local(poses, poses[-1])  # heading wrapped to [-pi, pi)
     ego = tuple(EgoStatusSample(pose, _vec(s, "ego_velocity", 2), _vec(s, "ego_acceleration", 2))
                 for pose, s in zip(poses, statuses))
     return PlanningSample(image=np.asarray(image), command=_vec(statuses[-1], "driving_command", 4), statuses=ego)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pdms
 import shapely
+from pdms.config import CANDIDATE_SAMPLING
 
 from ..logs import frame_ego_pose, frame_objects_global
 from ..scenes import SceneWindow
@@ -35,7 +36,7 @@ from .route import correct_route, load_route, route_lane_ids
 
 FORMAT = "navsim-pdm-scenario"
 FORMAT_VERSION = 1
-NUM_CANDIDATE_POSES = 8  # 4 s at 0.5 s
+NUM_CANDIDATE_POSES = CANDIDATE_SAMPLING.num_poses  # 4 s at 0.5 s
 
 
 class CacheBuildError(ValueError):
