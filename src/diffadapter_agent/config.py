@@ -31,6 +31,8 @@ from typing import Any, Mapping, Optional
 
 import torch
 
+from pdms.config import CANDIDATE_SAMPLING
+
 ATTENTION_MODES = ("asymmetric", "bidirectional")
 INTERFACES = ("inside", "outside_late", "final_only")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
@@ -47,7 +49,7 @@ def resolve_dtype(name: str) -> torch.dtype:
 @dataclass(frozen=True)
 class DiffAdapterConfig:
     # --- trajectory --------------------------------------------------------------------------------------------
-    num_future_poses: int = 8  # H, future waypoints at 2 Hz (4 s horizon, NAVSIM)
+    num_future_poses: int = CANDIDATE_SAMPLING.num_poses  # H = 8, future waypoints at 2 Hz (4 s horizon, NAVSIM)
     pose_dim: int = 3  # d, (x [m], y [m], heading [rad]) in the current ego frame, normalised to [-1, 1]
     history_length: int = 4  # T_h, ego states given to the history encoder (NAVSIM: 4 at 2 Hz, index -1 = now)
     # --- where the trajectory lives ----------------------------------------------------------------------------

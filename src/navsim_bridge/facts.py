@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import shapely
 
-from pdms.config import PACIFICA
+from pdms.config import CANDIDATE_SAMPLING, PACIFICA
 from pdms.se2 import normalize_angle
 
 from .cache.centerline import Path, centerline_poses, starting_lane
@@ -60,7 +60,7 @@ CLOSING_SPEED = 1.0  # [m/s]
 STOPPED_SPEED = 0.5  # [m/s]
 SPEED_CHANGE = 1.5  # [m/s] over the 4 s horizon
 LANE_CHANGE_OFFSET = 1.75  # [m] half a lane
-FUTURE_POSES = 8  # 4 s at 2 Hz
+FUTURE_POSES = CANDIDATE_SAMPLING.num_poses  # 4 s at 2 Hz
 STATIC_KINDS = ("traffic_cone", "barrier", "czone_sign", "generic_object")
 
 
