@@ -30,6 +30,7 @@ import numpy as np
 import shapely
 
 from .config import CANDIDATE_SAMPLING, OBJECT_TYPES
+from .interpolation import reference_poses_to_steps
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import MapIndex, ObjectTable
@@ -236,8 +237,6 @@ class Scene:
     @cached_property
     def reference_steps(self) -> np.ndarray:
         """(41, 3) reference poses at the scoring times (t = 0 ... 4 s)."""
-        from .interpolation import reference_poses_to_steps
-
         return reference_poses_to_steps(self.ego.timestamp_us, self.reference_poses, self.reference_interval_s)
 
     def with_observation(self, observation: Observation) -> "Scene":
