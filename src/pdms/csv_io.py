@@ -37,9 +37,10 @@ from typing import IO, Iterator, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from .config import CANDIDATE_SAMPLING
 from .results import PDMS
 
-NUM_POSES = 8  # poses per trajectory (0.5 s .. 4.0 s)
+NUM_POSES = CANDIDATE_SAMPLING.num_poses  # poses per trajectory (0.5 s .. 4.0 s)
 LONG_COLUMNS = ("token", "step", "x", "y", "heading")
 WIDE_COLUMNS = ("token",) + tuple(f"{c}{k}" for k in range(1, NUM_POSES + 1) for c in ("x", "y", "heading"))
 

@@ -29,7 +29,8 @@ from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 import numpy as np
 import shapely
 
-from .config import OBJECT_TYPES
+from .config import CANDIDATE_SAMPLING, OBJECT_TYPES
+from .interpolation import reference_poses_to_steps
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import MapIndex, ObjectTable
@@ -39,8 +40,8 @@ FORMAT = "navsim-pdm-scenario"
 FORMAT_VERSION = 1
 FORMAT_VERSION_V2 = 2  # version 1 plus the ``v2`` object (NAVSIM v2 / EPDMS inputs, docs/scenario-format.md)
 NUM_FRAMES = 51  # observation frames at 0.1 s in the interchange format (version 1)
-CANDIDATE_POSES = 8
-CANDIDATE_INTERVAL_S = 0.5
+CANDIDATE_POSES = CANDIDATE_SAMPLING.num_poses  # 8
+CANDIDATE_INTERVAL_S = CANDIDATE_SAMPLING.interval_s  # [s] 0.5
 
 
 class ScenarioError(ValueError):
@@ -236,8 +237,6 @@ class Scene:
     @cached_property
     def reference_steps(self) -> np.ndarray:
         """(41, 3) reference poses at the scoring times (t = 0 ... 4 s)."""
-        from .interpolation import reference_poses_to_steps
-
         return reference_poses_to_steps(self.ego.timestamp_us, self.reference_poses, self.reference_interval_s)
 
     def with_observation(self, observation: Observation) -> "Scene":
