@@ -17,7 +17,6 @@ the scoring cache (`docs/scenario-format.md`) plus the scores and simulated stat
 """
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence

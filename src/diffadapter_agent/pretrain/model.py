@@ -11,7 +11,7 @@ both are a few tokens per word; the tokenizer and the model are pure functions o
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Tuple
 
 import torch
