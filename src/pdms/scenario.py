@@ -151,11 +151,7 @@ class Observation:
             seen: set[str] = set()
             for i, obj in enumerate(objects):
                 path = f"{where}.frames[{f}][{i}]"
-                tok = _string(_field(obj, "token", path, token), f"{path}.token", token)
-                if tok in seen:
-                    raise ScenarioError(f"scenario {token}: {path}.token {tok!r} appears twice in frame {f}")
-                seen.add(tok)
-                typ = _string(_field(obj, "type", path, token), f"{path}.type", token)
+                tok, typ = _token_and_type(obj, path, token, seen, f"appears twice in frame {f}")
                 if typ not in OBJECT_TYPES:
                     raise ScenarioError(
                         f"scenario {token}: {path}.type {typ!r} is not one of {sorted(OBJECT_TYPES)}"
@@ -280,6 +276,15 @@ def _field(obj: Any, name: str, where: str, token: str) -> Any:
     if name not in obj:
         raise ScenarioError(f"scenario {token}: missing field {_join(where, name)}")
     return obj[name]
+
+
+def _token_and_type(obj: Any, where: str, token: str, seen: set, duplicate: str) -> tuple[str, str]:
+    """An object's token, unique among ``seen`` (else ScenarioError: "<where>.token <tok> <duplicate>"), and type."""
+    tok = _string(_field(obj, "token", where, token), f"{where}.token", token)
+    if tok in seen:
+        raise ScenarioError(f"scenario {token}: {where}.token {tok!r} {duplicate}")
+    seen.add(tok)
+    return tok, _string(_field(obj, "type", where, token), f"{where}.type", token)
 
 
 def _join(where: str, name: str) -> str:
@@ -480,11 +485,7 @@ def _map_from_list(raw_map: Any, token: str) -> tuple[MapObject, ...]:
     objects, seen = [], set()
     for i, m in enumerate(raw_map):
         where = f"map[{i}]"
-        mtok = _string(_field(m, "token", where, token), f"{where}.token", token)
-        if mtok in seen:
-            raise ScenarioError(f"scenario {token}: {where}.token {mtok!r} is not unique")
-        seen.add(mtok)
-        mtype = _string(_field(m, "type", where, token), f"{where}.type", token)
+        mtok, mtype = _token_and_type(m, where, token, seen, "is not unique")
         objects.append(MapObject(mtok, mtype, _polygon(m, where, token)))
     return tuple(objects)
 
