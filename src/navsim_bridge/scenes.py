@@ -25,6 +25,7 @@ import yaml
 
 from pdms.se2 import absolute_to_relative
 
+from .agent_input import build_agent_input
 from .logs import Frame, frames_ego_poses, list_log_files, load_log
 
 SPLIT_KEYS = frozenset({"data_split", "defaults", "name", "scene_filter"})  # a split file's own keys
@@ -171,8 +172,6 @@ class SceneWindow:
 
     def get_agent_input(self, sensor_blobs_path: Path | None, **kwargs: Any):
         """NAVSIM's evaluation-path agent input (see :func:`navsim_bridge.agent_input.build_agent_input`)."""
-        from .agent_input import build_agent_input
-
         return build_agent_input(self.frames, sensor_blobs_path, self.num_history_frames, **kwargs)
 
 

@@ -30,6 +30,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from pdms.config import PDMSConfig
 from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, read_results_csv,
                          read_trajectories)
 from pdms.parallel import ScoreItem, ScoringAborted, iter_scores, resolve_workers
@@ -167,8 +168,7 @@ def build_config(args: argparse.Namespace, config_cls: Any = None) -> Any:
     if not overrides:
         return None
     if config_cls is None:
-        from pdms.config import PDMSConfig as config_cls
-
+        config_cls = PDMSConfig
     defaults = config_cls()
     values = {f.name: getattr(defaults, f.name) for f in dataclasses.fields(config_cls)}
     scalars = {name: type(v) for name, v in values.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from .config import EPDMSConfig
 from .csv_io import atomic_write_text, read_trajectories
 from .epdms import AVERAGE_TOKEN, COLUMNS, add_extended_comfort, mean_row, score_epdms
 from .results import EPDMS, invalid_row
@@ -37,7 +38,6 @@ def format_epdms_csv(rows: Sequence[dict]) -> str:
 def run_epdms(args: argparse.Namespace) -> int:
     from .cli import (CLIError, Problem, _print_problems, build_config, load_loader, load_scenes, plan_run,
                       problems_path, write_problems)
-    from .config import EPDMSConfig
 
     out = Path(args.out)
     report = problems_path(out)

@@ -35,7 +35,9 @@ import numpy as np
 import shapely
 
 from .config import PACIFICA
+from .geometry import box_coords, closed_ring
 from .scenario import EgoState, MapObject, Observation, Scenario, ScenarioError, Scene
+from .safe_pickle import UnsafePickleError, load
 from .scene_v2 import PastHuman, SceneV2
 
 CACHE_FILE = "metric_cache.pkl"
@@ -157,7 +159,6 @@ STAND_INS: dict[tuple[str, str], Any] = {
 
 def load_metric_cache(path: "os.PathLike | str") -> _Pickled:
     """The stand-in tree of one ``metric_cache.pkl`` (restricted unpickling; see the module docstring)."""
-    from .safe_pickle import UnsafePickleError, load
 
     try:
         with lzma.open(path, "rb") as fh:
@@ -321,7 +322,6 @@ def _box_geometry(obj: Any, track: _Track) -> shapely.Polygon:
     box = _kind(obj, "Agent", "StaticObject").get("_box")
     if "geometry" in box.fields:
         return _polygon(box.fields["geometry"], f"box of {track.token}")
-    from .geometry import box_coords, closed_ring
 
     x, y, h, length, width, _ = track.box
     coords = box_coords(np.array([x, y]), np.array(h), length / 2.0, width / 2.0)

@@ -14,6 +14,7 @@ from diffadapter_agent.pretrain.data import IGNORE, answer_masks, encode_batch, 
 from diffadapter_agent.pretrain.model import MiniVLMConfig, build_processor
 from diffadapter_agent.pretrain.trainer import PretrainConfig, answer_accuracy, pretrain
 from navsim_bridge.facts import SceneFacts
+from world_fixtures import small_synth_world  # noqa: F401 (the shared fixture)
 
 SMALL = MiniVLMConfig(hidden_size=32, intermediate_size=64, num_layers=3, head_dim=16, mrope_section=(4, 2, 2),
                       vision_depth=2, vision_hidden=32, vision_intermediate=64, deepstack_indexes=(0,),

@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from diffadapter_agent.model.diffusion import NoiseSchedule, sample
+
 Series = Sequence[float] | tuple[Sequence[float], Sequence[float]]
 
 
@@ -68,7 +70,6 @@ def collect_layerwise_diagnostics(model: Any, cache: Any, x_T: Any, schedule: An
     """
     import torch
 
-    from diffadapter_agent.model.diffusion import NoiseSchedule, sample
 
     records = []
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+from ..maps import load_map, map_path
+
 from .roadmap import (
     CARPARK_AREA, INTERSECTION, LANE, LANE_CONNECTOR, ROADBLOCK, ROADBLOCK_CONNECTOR, MapArea, MapBlock, MapLane,
     RoadMap,
@@ -54,7 +56,6 @@ def road_map_from_api(api) -> RoadMap:
 
 @functools.lru_cache(maxsize=8)
 def _load(maps_root: str, map_name: str, mtime_ns: int) -> RoadMap:
-    from ..maps import load_map
 
     return road_map_from_api(load_map(maps_root, map_name))
 
@@ -64,7 +65,6 @@ def load_road_map(maps_root: str | Path, map_name: str) -> RoadMap:
 
     Errors (missing json / gpkg / layer / column) are the maps package's ``MapError`` (a ValueError).
     """
-    from ..maps import map_path
 
     path = map_path(maps_root, map_name)
     return _load(str(Path(maps_root).resolve()), map_name, path.stat().st_mtime_ns)

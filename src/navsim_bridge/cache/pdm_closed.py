@@ -37,7 +37,10 @@ from typing import Any, Sequence
 import numpy as np
 import shapely
 
+import pdms
 from pdms.config import PACIFICA
+from pdms.epdms import score_proposals_epdms
+from pdms.scenario import Observation
 from pdms.se2 import normalize_angle
 
 from ..logs import AGENT_NAMES, GlobalObjects
@@ -213,7 +216,6 @@ def forecast_observation(forecast: Forecast, num_steps: int = 51):
     Red lights are left out (the scorer skips every ``red_light`` token); collided objects stay in and are
     passed as ``collided_track_ids`` (the scorer's initial ignore lists), as in NAVSIM.
     """
-    from pdms.scenario import Observation
 
     keep = np.array([k for k in range(len(forecast.tokens)) if not forecast.is_red_light(k)], dtype=np.int64)
     steps = np.arange(num_steps)
@@ -384,8 +386,6 @@ def run_pdm_closed(
     the proposal with the v1.1 scorer (NAVSIM v1.1 caches), ``"epdms"`` with the v2.2 scorer (NAVSIM v2.2
     caches: TLC and DDC multipliers, LK, unmasked EP; the forecast's red lights count for TLC).
     """
-    import pdms
-
     rear_axle = np.asarray(ego["rear_axle"], dtype=np.float64)
     paths = [centerline] + [centerline.offset(o) for o in config.lateral_offsets]
     generator = ProposalGenerator(paths, speed_limit, forecast, rear_axle, ego["velocity"][0], config)
@@ -393,8 +393,6 @@ def run_pdm_closed(
     state0 = initial_state(rear_axle, ego["velocity"], ego["acceleration"])
     simulated = pdms.simulate(state0, proposals)
     if metric == "epdms":
-        from pdms.epdms import score_proposals_epdms
-
         red = [(forecast.tokens[k], forecast.maps[0][k]) for k in range(len(forecast.tokens))
                if forecast.is_red_light(k)]  # the same red lights in every forecast map
         steps = config.proposal_steps + 1

@@ -28,7 +28,7 @@ from pdms.safe_pickle import dump_portable
 from ..maps.builder import MapBuilder
 from ..maps.schema import CITIES, NUPLAN_MAP_VERSION
 from ..maps.writer import write_maps_root
-from .frames import FrameOptions, build_log_frames
+from .frames import CAMERA_NAMES, FrameOptions, build_log_frames
 from .layouts import build_corridor, build_intersection
 from .scenario import plan_log
 from .splits import SCENE_FRAMES, write_split
@@ -204,7 +204,6 @@ def _config_from_args(args: argparse.Namespace) -> WorldConfig:
     if w < 64 or h < 64:
         raise ValueError(f"--image-size must be at least 64x64, got {w}x{h}")
     cams = tuple(c.strip() for c in str(args.cameras).split(",") if c.strip())
-    from .frames import CAMERA_NAMES
     unknown = [c for c in cams if c not in CAMERA_NAMES]
     if unknown:
         raise ValueError(f"--cameras: unknown {unknown}; known {list(CAMERA_NAMES)}")

@@ -1,4 +1,5 @@
-"""Fixtures shared by the diffadapter_agent tests."""
+"""A small synthetic world shared by the pretraining and mini-VLM tests (imported by them; not a conftest, whose
+module name would shadow tests/navsim_bridge/conftest.py for the helpers imported from it)."""
 from __future__ import annotations
 
 import pytest
