@@ -63,7 +63,7 @@ class DemoConfig:
     seed: int = 0
     image_width: int = 640  # [px] CAM_F0
     image_height: int = 360  # [px]
-    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: +1.6 PDMS so far,
+    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: not yet above the MLP,
     # see docs/mini-vlm.md) or a model directory
     backbone: str = "tiny"
     train_steps: int = 1500  # optimizer steps of each DiffAdapter agent
