@@ -35,7 +35,7 @@ from navsim.planning.training.abstract_feature_target_builder import (  # noqa: 
     AbstractFeatureBuilder, AbstractTargetBuilder,
 )
 
-from diffadapter_agent import navsim_compat  # noqa: E402
+from diffadapter_agent.agent import navsim_compat  # noqa: E402
 from diffadapter_agent.agent import DiffAdapterAgent  # noqa: E402
 from diffadapter_agent.model.diffusion import fit_pose_normalizer  # noqa: E402
 from pdms.csv_io import read_trajectories  # noqa: E402
