@@ -44,7 +44,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     d = DemoConfig()
-    if args.seed == json.loads((demo / "demo_summary.json").read_text()).get("seed", d.seed):
+    if args.seed == json.loads(summary_file.read_text()).get("seed", d.seed):
         print("fresh_world_margins: error: --seed is the demo world's seed", file=sys.stderr)
         return 2
     out = demo / f"fresh-{args.seed}"
