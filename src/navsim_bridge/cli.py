@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from .cache.build import METRICS, CacheConfig
 from .cache.runner import build_split_cache
 from .paths import resolve_paths
 from .scenes import load_split
@@ -20,10 +21,13 @@ PROG = "navsim-bridge"
 def _add_cache_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "cache",
-        help="build the scoring caches (NAVSIM v1.1 metric caches, interchange form) of a split",
+        help="build the scoring caches (NAVSIM v1.1 or v2.2 metric caches, interchange form) of a split",
         description="Build one gzip JSON Lines cache file per log: <out>/<log_name>.jsonl.gz. Resumable: tokens "
                     "already cached are skipped. pdms-score reads the output directory directly.",
     )
+    p.add_argument("--metric", choices=METRICS, default="pdms",
+                   help="pdms: NAVSIM v1.1 caches (format version 1); epdms: NAVSIM v2.2 caches for EPDMS (format "
+                        "version 2). A folder holds one kind (default pdms)")
     p.add_argument("--split", required=True, help="split name (<data-root>/splits/<name>.yaml or NAVSIM's) or a YAML path")
     p.add_argument("--data-root", help="dataset root (default: $OPENSCENE_DATA_ROOT)")
     p.add_argument("--maps-root", help="nuPlan maps root (default: $NUPLAN_MAPS_ROOT, else <data-root>/maps)")
@@ -78,7 +82,7 @@ def _run_cache(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         return _fail(f"--out {out} exists and is not a directory")
     summary = build_split_cache(split, log_dir, maps_root, out, workers=args.workers, tokens=args.tokens,
-                                progress=not args.no_progress)
+                                config=CacheConfig(metric=args.metric), progress=not args.no_progress)
     print(summary.line())
     if summary.failures:
         print(f"{len(summary.failures)} scene(s) failed; see {out / 'failures.tsv'}", file=sys.stderr)

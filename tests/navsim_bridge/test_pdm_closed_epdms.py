@@ -1,7 +1,7 @@
 """PDM-Closed with NAVSIM v2.2's proposal scoring reproduces the references of the official v2.2 caches.
 
 The bridge builds the scoring cache of navsim-world tokens from the OpenScene-layout logs and maps with
-``CacheConfig(reference_metric="epdms")``; its PDM-Closed trajectory must equal ``MetricCache.trajectory``
+``CacheConfig(metric="epdms")``; its PDM-Closed trajectory must equal ``MetricCache.trajectory``
 of the official v2.2 metric cache (read with pdms.navsim_cache). With the v1.1 scorer it differs, so the
 comparison tells the two apart.
 """
@@ -46,15 +46,14 @@ def test_epdms_selection_reproduces_the_v22_references(windows_and_references):
     errors, v11_errors = [], []
     for window in windows:
         for metric, out in (("epdms", errors), ("pdms", v11_errors)):
-            cache = build_scene_cache(window, road, CacheConfig(reference_metric=metric, include_red_lights=False,
+            cache = build_scene_cache(window, road, CacheConfig(metric=metric, include_red_lights=False,
                                                                 include_candidate=False))
             poses = np.asarray(cache["pdm_reference"]["poses"])
             out.append(np.abs(poses - refs[window.token]).max())
-    assert max(errors) < 1e-6, errors
+    assert max(errors) < 1e-8, errors
     assert max(v11_errors) > 0.5  # the v1.1 scorer picks other proposals here
 
 
-def test_unknown_reference_metric_is_refused(windows_and_references):
-    windows, road, _ = windows_and_references
+def test_unknown_metric_is_refused():
     with pytest.raises(ValueError, match="metric must be 'pdms' or 'epdms'"):
-        build_scene_cache(windows[0], road, CacheConfig(reference_metric="v3"))
+        CacheConfig(metric="v3")

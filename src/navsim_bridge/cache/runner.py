@@ -9,6 +9,8 @@
 * A scene that raises is recorded as ``(token, log, "<ErrorType>: message")``; the run goes on. The failures of
   the run are written to ``failures.tsv`` in the cache directory.
 * ``workers > 1`` uses a ``multiprocessing`` pool (logs are independent); ``workers = 1`` runs in-process.
+* One folder holds one kind of cache (``CacheConfig.metric``: NAVSIM v1.1 or v2.2); ``store.claim_format``
+  refuses a folder of the other kind before any work starts.
 """
 from __future__ import annotations
 
@@ -156,7 +158,9 @@ def build_split_cache(
     for map_name in sorted({job.map_name for job in jobs}):
         load_road_map(maps_root, map_name)  # preflight: map errors are reported once, before any work
     cache_dir = Path(cache_dir)
+    store.check_format(cache_dir, config.metric)  # before any directory is made
     cache_dir.mkdir(parents=True, exist_ok=True)
+    store.claim_format(cache_dir, config.metric, config.format_version)
     total = sum(len(job.tokens) for job in jobs)
     results: list[LogResult] = []
     bar = tqdm(total=total, desc=f"caching {split.name}", unit="scene", disable=not progress)
@@ -193,20 +197,24 @@ def build_split_cache(
         "failed": len(failures),
         "seconds": round(summary.seconds, 3),
         "workers": workers,
+        "metric": config.metric,
+        "format_version": config.format_version,
     })
     return summary
 
 
 def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequence[str], workers: int,
-                 progress: bool | None = None) -> dict[str, str]:
+                 progress: bool | None = None, config: CacheConfig = CacheConfig()) -> dict[str, str]:
     """Build the scoring caches of ``tokens`` (those a ``ScoringCache.missing`` found) before a run reads them.
 
-    Returns token -> reason for every scene whose cache could not be built (a run scores it as invalid).
+    ``config.metric`` picks NAVSIM v1.1 (``"pdms"``) or v2.2 (``"epdms"``) caches; a folder holding the other kind
+    is a ``store.CacheStoreError``. Returns token -> reason for every scene whose cache could not be built (a run
+    scores it as invalid).
     """
     if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
         raise store.CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
     summary = build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(), cache_dir,
-                                workers=workers, tokens=list(tokens), progress=progress is not False)
+                                workers=workers, tokens=list(tokens), config=config, progress=progress is not False)
     if summary.failures:
         token, log_name, error = summary.failures[0]
         print(f"scoring cache: {len(summary.failures)} scene(s) could not be cached (evaluation scores them as "

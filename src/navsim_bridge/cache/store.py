@@ -3,11 +3,17 @@
 Layout of a cache directory::
 
     <cache_dir>/<log_name>.jsonl.gz     one interchange scenario (scenario-format.md) per line
+    <cache_dir>/cache_format.yaml       what every scenario of the folder is: metric and format version
     <cache_dir>/failures.tsv            token, log, error of every scene that could not be cached (last run)
     <cache_dir>/cache_info.yaml         split, data split, counts, timings of the last run
 
 The ``.jsonl.gz`` files are exactly the interchange form, so ``pdms.load_scenarios(<cache_dir>)`` and
-``pdms-score`` read the directory as it is (the other two files have extensions no scenario reader picks up).
+``pdms-score`` read the directory as it is (the other files have extensions no scenario reader picks up).
+
+One folder holds one kind of cache: NAVSIM v1.1 (``metric: pdms``, format version 1) or NAVSIM v2.2
+(``metric: epdms``, format version 2). :func:`claim_format` writes ``cache_format.yaml`` when a build starts
+and refuses a folder that holds the other kind, so that a v1 cache is never taken for a v2 one (or back);
+folders written before the marker existed are judged by the ``format_version`` of their scenarios.
 A log file is rewritten as a whole through a temporary file and ``os.replace``; an interrupted run leaves
 either the previous or the new complete file, never a torn one. Floats are written with ``repr`` precision,
 so a cache round-trips bit-exactly.
@@ -25,6 +31,8 @@ from typing import Any, Iterable, Iterator
 SUFFIX = ".jsonl.gz"
 FAILURES_FILE = "failures.tsv"
 INFO_FILE = "cache_info.yaml"
+FORMAT_FILE = "cache_format.yaml"
+METRIC_OF_VERSION = {1: "pdms", 2: "epdms"}  # interchange format version -> the metric its caches serve
 COMPRESS_LEVEL = 1
 
 
@@ -178,3 +186,66 @@ def write_info(cache_dir: Path, info: dict[str, Any]) -> Path:
     path = Path(cache_dir) / INFO_FILE
     _atomic_write_bytes(path, yaml.safe_dump(info, sort_keys=False).encode("utf-8"))
     return path
+
+
+def _first_scenario_version(path: Path) -> int | None:
+    """``format_version`` of the first scenario of a cache file (1 when absent); None when unreadable or empty."""
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as handle:
+            line = handle.readline()
+        return int(json.loads(line).get("format_version", 1)) if line.strip() else None
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError,
+            ValueError):
+        return None  # an unreadable file is rebuilt; it says nothing about the folder
+
+
+def folder_metric(cache_dir: Path) -> str | None:
+    """The metric (``"pdms"`` or ``"epdms"``) whose caches ``cache_dir`` holds; None for a folder without caches.
+
+    ``cache_format.yaml`` when present, else the format version of the cache files' first scenarios (folders
+    from before the marker); scenarios of two versions in one folder are a :class:`CacheStoreError`.
+    """
+    import yaml
+
+    marker = Path(cache_dir) / FORMAT_FILE
+    if marker.is_file():
+        try:
+            info = yaml.safe_load(marker.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            raise CacheStoreError(f"{marker} is unreadable ({type(err).__name__}); delete it if the folder is "
+                                  f"yours") from None
+        metric = info.get("metric") if isinstance(info, dict) else None
+        if metric not in METRIC_OF_VERSION.values():
+            raise CacheStoreError(f"{marker} names no known metric (got {metric!r}; expected pdms or epdms)")
+        return metric
+    versions = {v for v in map(_first_scenario_version, cache_files(cache_dir)) if v is not None}
+    unknown = versions - set(METRIC_OF_VERSION)
+    if unknown:
+        raise CacheStoreError(f"scoring-cache folder {cache_dir} holds scenarios of format version "
+                              f"{sorted(unknown)[0]}, which this bridge does not write")
+    if len(versions) > 1:
+        raise CacheStoreError(f"scoring-cache folder {cache_dir} mixes format versions 1 and 2 (NAVSIM v1.1 and v2.2 "
+                              f"caches); keep one kind per folder")
+    return METRIC_OF_VERSION[versions.pop()] if versions else None
+
+
+def check_format(cache_dir: Path, metric: str) -> None:
+    """Raise :class:`CacheStoreError` when ``cache_dir`` holds caches of another metric than ``metric``."""
+    found = folder_metric(cache_dir) if Path(cache_dir).is_dir() else None
+    if found is not None and found != metric:
+        version = {m: v for v, m in METRIC_OF_VERSION.items()}
+        raise CacheStoreError(
+            f"scoring-cache folder {cache_dir} holds {found} caches (format version {version[found]}), not {metric} "
+            f"caches (format version {version[metric]}); use another cache folder for {metric}")
+
+
+def claim_format(cache_dir: Path, metric: str, format_version: int) -> None:
+    """:func:`check_format`, then record the folder's metric in ``cache_format.yaml`` (once)."""
+    import yaml
+
+    check_format(cache_dir, metric)
+    marker = Path(cache_dir) / FORMAT_FILE
+    if not marker.is_file():
+        text = yaml.safe_dump({"format": "navsim-pdm-scenario", "format_version": format_version, "metric": metric},
+                              sort_keys=False)
+        _atomic_write_bytes(marker, text.encode("utf-8"))
