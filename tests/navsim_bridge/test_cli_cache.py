@@ -74,6 +74,43 @@ def test_tokens_subset_and_unknown_token(mini_root, tmp_path, capsys):
     assert code == 2 and err.strip() == "navsim-bridge: error: unknown token 'nope' for split minitest"
 
 
+def test_metric_epdms_writes_v2_scenarios_in_a_folder_of_its_own(built, mini_root, tmp_path, capsys):
+    out = tmp_path / "v2"
+    code, _, _ = _run(capsys, "cache", "--split", "minitest", "--metric", "epdms", "--data-root", str(mini_root),
+                      "--out", str(out), "--tokens", "mini-log-0-004", "mini-log-0-005", "--no-progress")
+    assert code == 0 and store.folder_metric(out) == "epdms"
+    rows = list(store.iter_cache(out))
+    assert [r["format_version"] for r in rows] == [2, 2] and "red_lights" not in rows[0]
+    first, second = (item.scene for item in pdms.load_scenarios(out))
+    assert first.observation.num_frames == 41 and len(first.v2.red_lights) == 41
+    assert first.v2.log_name == "mini-log-0" and first.v2.frame_type == "original"
+    assert second.v2.start_time_s - first.v2.start_time_s == pytest.approx(0.5)
+    assert first.v2.past_human.states.shape == (4, 8) and first.v2.past_human.time_us[-1] == first.ego.timestamp_us
+    # a v1.1 folder is not completed with v2.2 caches, nor the other way round
+    code, _, err = _run(capsys, "cache", "--split", "minitest", "--metric", "epdms", "--data-root", str(mini_root),
+                        "--out", str(built), "--no-progress")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert f"scoring-cache folder {built} holds pdms caches (format version 1), not epdms caches" in err
+    code, _, err = _run(capsys, "cache", "--split", "minitest", "--data-root", str(mini_root), "--out", str(out),
+                        "--no-progress")
+    assert code == 2 and "holds epdms caches (format version 2), not pdms caches" in err
+
+
+def test_folder_metric_without_marker_and_with_a_bad_one(built, tmp_path):
+    folder = tmp_path / "legacy"
+    shutil.copytree(built, folder)
+    (folder / store.FORMAT_FILE).unlink()
+    assert store.folder_metric(folder) == "pdms"  # judged by its scenarios
+    v2 = dict(store.read_log(folder / "mini-log-1.jsonl.gz")[0], format_version=2)
+    store.write_log(folder, "mini-log-1", [v2])
+    with pytest.raises(store.CacheStoreError, match="mixes format versions 1 and 2"):
+        store.folder_metric(folder)
+    (folder / store.FORMAT_FILE).write_text("metric: v9\n")
+    with pytest.raises(store.CacheStoreError, match="names no known metric"):
+        store.folder_metric(folder)
+    assert store.folder_metric(tmp_path / "empty") is None
+
+
 def _copy_root(mini_root, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(mini_root, root)
