@@ -12,6 +12,8 @@ differs between the v1.1 and v2.2 selections. ``NAVSIM_WORLD_ALL_LOGS=1`` runs a
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 import os
 import sys
@@ -23,10 +25,12 @@ import shapely
 
 import pdms
 from navsim_bridge.cache import store
-from navsim_bridge.cache.build import CacheConfig
+from navsim_bridge.cache.build import CacheConfig, build_scene_cache
+from navsim_bridge.cache.mapview import load_road_map
 from navsim_bridge.cache.runner import build_split_cache
 from navsim_bridge.cli import main
-from navsim_bridge.scenes import load_split
+from navsim_bridge.logs import load_log
+from navsim_bridge.scenes import load_split, split_windows
 from pdms.csv_io import read_trajectories
 from pdms.epdms import METRICS, score_epdms_batch
 from pdms.navsim_cache import cache_files, load_scene
@@ -182,3 +186,23 @@ def test_a_v1_cache_folder_is_never_taken_for_v2(official, tmp_path, capsys):
     assert store.folder_metric(tmp_path / "v2") == "epdms"
     scene = pdms.load_scenarios(tmp_path / "v2")[0].scene
     assert scene.v2 is not None and scene.observation.num_frames == 41
+
+
+def test_v2_red_lights_follow_the_logged_route_not_the_corrected_one():
+    """NAVSIM v2.2 takes the cache's red lights from the frame's ``roadblock_ids`` as logged (the processor's own
+    ``_load_route_dicts``), PDM-Closed from its corrected route; navsim-world's routes need no correction, so the
+    route is broken here: without block 1189 the correction puts it back, the cache's red lights stay empty."""
+    world = GOLDEN / "world"
+    only = dataclasses.replace(_world_split().scene_filter, max_scenes=None, log_names=None,
+                               tokens=("1ce23c1e7e243403",))
+    window = next(split_windows(load_log(world / "navsim_logs" / "test" / "synth-0078-00016-intersection.pkl"), only))
+    road = load_road_map(world / "maps", window.map_name)
+    config = CacheConfig(metric="epdms")
+    logged = build_scene_cache(window, road, config)
+    assert {light["token"] for step in logged["v2"]["red_lights"] for light in step} == {"red_light_1192"}
+    broken = copy.copy(window)
+    broken.frames = list(window.frames)
+    broken.frames[window.current_index] = dict(window.current_frame, roadblock_ids=["1099", "1154"])
+    cache = build_scene_cache(broken, road, config)
+    assert cache["meta"]["route_roadblock_ids"] == ["1099", "1189", "1154"]  # corrected: 1189 is back
+    assert all(step == [] for step in cache["v2"]["red_lights"])

@@ -29,7 +29,8 @@ def built(mini_root, tmp_path_factory):
 
 def test_cache_is_readable_by_pdms_and_scores_the_human(built):
     files = sorted(p.name for p in built.iterdir())
-    assert files == ["cache_format.yaml", "cache_info.yaml", "failures.tsv", "mini-log-0.jsonl.gz", "mini-log-1.jsonl.gz"]
+    assert files == ["cache_format.yaml", "cache_info.yaml", "failures.tsv", "mini-log-0.jsonl.gz",
+                     "mini-log-1.jsonl.gz"]
     scenarios = pdms.load_scenarios(built)
     assert len(scenarios) == 10
     assert [s.scene.token for s in scenarios[:5]] == [f"mini-log-0-{i:03d}" for i in range(3, 8)]

@@ -149,9 +149,9 @@ def human_trajectory(window: SceneWindow) -> np.ndarray:
     """The logged future as 8 ego-frame poses (8, 3) at 0.5 ... 4 s, as NAVSIM v2.2 caches it.
 
     ``MetricCacheProcessor._extract_ego_future_trajectory``: the rear axles (:func:`nuplan_rear_axle`) of frames
-    3 ... 11 through nuPlan's
-    ``absolute_to_relative_poses`` (inverse of the first 3x3 matrix times each matrix, heading ``arctan2`` of
-    the product). Not the bits of ``window.get_future_trajectory`` (NAVSIM's element-wise conversion).
+    3 ... 11 through nuPlan's ``absolute_to_relative_poses`` (inverse of the first 3x3 matrix times each matrix,
+    heading ``arctan2`` of the product). Not the bits of ``window.get_future_trajectory`` (NAVSIM's element-wise
+    conversion).
     """
     start = window.current_index
     if start + NUM_CANDIDATE_POSES >= len(window.frames):
