@@ -11,7 +11,8 @@ ego y -> left). Drawn, bottom to top:
   *simulated* agent trajectory every 0.5 s (red outlines) - the states the score was computed on;
 * the ego box at t0 (black).
 
-The title carries the sub-scores NC, DAC, TTC, C, EP and the PDMS. Input is the interchange scenario dict of
+The title carries the sub-scores NC, DAC, TTC, C, EP and the PDMS (with ``table=pdms.results.EPDMS``: NC ... EC
+and the EPDMS). Input is the interchange scenario dict of
 the scoring cache (`docs/scenario-format.md`) plus the scores and simulated states the caller computed
 (`pdms-eval --plots`: `navsim_bridge.evaluate.render_plots`); this module only draws.
 """
@@ -24,7 +25,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pdms.config import PACIFICA
-from pdms.results import PDMS, REPORT_KEYS
+from pdms.results import PDMS, REPORT_KEYS, ResultTable
 from pdms.se2 import global_to_local as to_ego
 
 DRIVABLE_TYPES = ("ROADBLOCK", "INTERSECTION", "CARPARK_AREA", "DRIVABLE_AREA")
@@ -73,13 +74,16 @@ def _view_box(points: Sequence[np.ndarray], margin: float = 12.0, min_half: floa
     return centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half
 
 
-def score_title(scores: Mapping[str, float]) -> str:
-    """'NC 1.00 · DAC 1.00 · ... · PDMS 0.87' from a mapping with keys nc, dac, ttc, comfort, ep, score."""
-    return " · ".join(f"{PDMS.label(key)} {float(scores[key]):.2f}" for key in REPORT_KEYS if key in scores)
+def score_title(scores: Mapping[str, float], table: ResultTable = PDMS) -> str:
+    """'NC 1.00 · DAC 1.00 · ... · PDMS 0.87' from a mapping with keys nc, dac, ttc, comfort, ep, score (EPDMS:
+    its metrics in column order)."""
+    keys = REPORT_KEYS if table is PDMS else table.keys
+    return " · ".join(f"{table.label(key)} {float(scores[key]):.2f}" for key in keys if key in scores)
 
 
 def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: np.ndarray,
-               simulated: np.ndarray | None, scores: Mapping[str, float], title: str = "") -> Path:
+               simulated: np.ndarray | None, scores: Mapping[str, float], title: str = "",
+               table: ResultTable = PDMS) -> Path:
     """Draw one scene (interchange dict), the agent's (8, 3) ego-frame poses and its simulated states (41, >=3
     global rear-axle x, y, heading) into a PNG at `path` (written atomically). Returns the path."""
     import matplotlib
@@ -155,7 +159,7 @@ def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: 
     ax.set_xlabel("lateral offset [m], right positive (= -ego y)")
     ax.set_ylabel("ego x [m] (forward)")
     head = f"{title}\n" if title else ""
-    ax.set_title(head + score_title(scores), fontsize=9)
+    ax.set_title(head + score_title(scores, table), fontsize=9)
     ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     out = Path(path)

@@ -1,8 +1,10 @@
 """`pdms-eval`'s workers and backends: one `Worker` (an agent plus the scoring of its trajectories) per process,
 running per-log tasks in this process, a pool of spawned processes, or Ray actors.
 
-A task is some tokens of one log (`LogTask`); its result (`TaskResult`) holds NAVSIM rows (`pdms.results`),
-the agent's trajectories and the failures (stage and reason of every token that became an invalid row). One bad
+A task is some tokens of one log (`LogTask`); its result (`TaskResult`) holds NAVSIM rows (`pdms.results`: v1.1's,
+or v2's one-stage rows with EC left empty under ``metric="epdms"``), the agent's trajectories, the failures
+(stage and reason of every token that became an invalid row) and, for EPDMS, each scored token's
+`pdms.epdms_frames.ECFrame` (the driver computes EC across tokens at the end). One bad
 scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks and keeps the result files.
 """
 from __future__ import annotations
@@ -10,15 +12,17 @@ from __future__ import annotations
 import os
 import time
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 import pdms
+from pdms.epdms import score_epdms
+from pdms.epdms_frames import ECFrame
 from pdms.parallel import die_with_parent
-from pdms.results import invalid_row, result_rows
+from pdms.results import TABLES, invalid_row, result_rows
 
 from .agent_registry import AgentSpec
 from .cache.reader import ScoringCache, check_scoring_scene
@@ -47,6 +51,7 @@ class TaskResult:
     trajectories: dict[str, np.ndarray]  # token -> (8, 3)
     failures: list[dict]  # {"token", "log_name", "stage", "error"}
     seconds: float
+    frames: dict[str, ECFrame] = field(default_factory=dict)  # EPDMS: token -> what EC needs
 
 
 @dataclass
@@ -92,7 +97,10 @@ def camera_request(sensor_config: Any, num_history_frames: int = 4) -> tuple[tup
 class Worker:
     """One agent instance plus what is needed to turn tokens into scored rows."""
 
-    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int):
+    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
+                 metric: str = "pdms"):
+        self.metric = metric
+        self.table = TABLES[metric]
         self.agent = spec.build()
         self.split = split
         self.paths = paths
@@ -109,7 +117,8 @@ class Worker:
                                max_scenes=None)
         loader = SceneLoader(self.paths.log_dir(self.split.data_split), scene_filter,
                              self.paths.sensor_dir(self.split.data_split))
-        self.cache.log(task.log_name)  # an unreadable cache file fails the task here, naming the file
+        if not self.cache.is_navsim:  # a NAVSIM folder is read per token
+            self.cache.log(task.log_name)  # an unreadable cache file fails the task here, naming the file
         for i in range(0, len(task.tokens), self.batch_size):
             self._run_batch(loader, task.tokens[i:i + self.batch_size], task.log_name, result)
         result.seconds = time.perf_counter() - start
@@ -118,7 +127,7 @@ class Worker:
     def _fail(self, result: TaskResult, token: str, log_name: str, stage: str, err: BaseException) -> None:
         frame = traceback.extract_tb(err.__traceback__)[-1:] if err.__traceback__ else []
         where = f" ({Path(frame[0].filename).name}:{frame[0].lineno})" if frame else ""
-        result.rows.append(invalid_row(token))
+        result.rows.append(invalid_row(token, self.table))
         result.failures.append({"token": token, "log_name": log_name, "stage": stage,
                                 "error": f"{type(err).__name__}: {err}{where}"})
 
@@ -128,8 +137,8 @@ class Worker:
             stage = "load"
             try:
                 window = loader.get_scene(token)
-                scenario = self.cache.scenario(token, log_name)
-                scoring_scene = check_scoring_scene(pdms.scene_from_dict(scenario))
+                scoring_scene = check_scoring_scene(self.cache.scene(token, log_name))
+                scenario = self.cache.scenario(token, log_name) if self.requires_scene else None
                 stage = "agent_input"
                 agent_input = window.get_agent_input(loader.sensor_blobs_path, camera_names=self.cameras,
                                                      camera_frames=self.camera_frames)
@@ -145,12 +154,14 @@ class Worker:
             if traj is None:
                 continue
             try:
-                scored = score_trajectory(scoring_scene, traj)
+                rows, frame = score_rows(scoring_scene, traj, token, self.metric)
             except Exception as err:
                 self._fail(result, token, log_name, "score", err)
                 continue
-            result.rows.extend(result_rows(scored, [token]))
+            result.rows.extend(rows)
             result.trajectories[token] = traj
+            if frame is not None:
+                result.frames[token] = frame
 
     def _predict(self, ready: list, result: TaskResult, log_name: str) -> list[np.ndarray | None]:
         """Trajectories of a batch; when the batched call fails, each scene is retried alone to find the culprit."""
@@ -193,11 +204,18 @@ def score_trajectory(scoring_scene: Any, poses: np.ndarray, details: bool = Fals
     return pdms.score(scoring_scene, poses[None], details=details)
 
 
+def score_rows(scoring_scene: Any, poses: np.ndarray, token: str, metric: str) -> tuple[list[dict], ECFrame | None]:
+    """The result row of one (8, 3) trajectory: v1.1 PDMS, or EPDMS without EC plus the token's EC frame."""
+    if metric == "epdms":
+        return score_epdms(scoring_scene, poses[None]).rows(token), ECFrame.of(scoring_scene)
+    return result_rows(score_trajectory(scoring_scene, poses), [token]), None
+
+
 # Per-process worker for the process-pool backend.
 _PROCESS_WORKER: dict[str, Worker] = {}
 
 
-def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
+def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int, metric: str,
                   threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
     """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
     (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
@@ -211,7 +229,7 @@ def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Pa
         identity = getattr(mp.current_process(), "_identity", ()) or (1,)
         os.environ["CUDA_VISIBLE_DEVICES"] = gpus[(identity[0] - 1) % len(gpus)]
     try:
-        _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size)
+        _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size, metric)
     except Exception as err:  # noqa: BLE001 - reported by _run_in_process
         message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
         _PROCESS_WORKER["error"] = EvaluationError(message or type(err).__name__)
@@ -224,8 +242,9 @@ def _run_in_process(task: LogTask) -> TaskResult:
 
 
 class _RayWorker:  # wrapped with ray.remote lazily
-    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int):
-        self.worker = Worker(spec, split, paths, cache_dir, batch_size)
+    def __init__(self, spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int,
+                 metric: str = "pdms"):
+        self.worker = Worker(spec, split, paths, cache_dir, batch_size, metric)
 
     def run(self, task: LogTask) -> TaskResult:
         return self.worker.run(task)

@@ -11,14 +11,29 @@ This module is the driver: it plans per-log tasks, runs them on a backend (`eval
 `pdms.results`; incremental writing, run records and resuming from `pdms.resume`; `bev` draws the pictures
 that `render_plots` scores.
 
-Outputs in `--out` (default `<exp_root or .>/pdms_eval/<agent>-<split>`):
+Outputs in `--out` (default `<exp_root or .>/pdms_eval/<agent>-<split>`, `<agent>-<split>-epdms` for EPDMS):
 
-    scores.csv         NAVSIM v1.1's result CSV (index column, token, valid, 7 metrics, `average` row last)
+    scores.csv         NAVSIM v1.1's result CSV (index column, token, valid, 7 metrics, `average` row last), or
+                       with --metric epdms NAVSIM v2's one-stage CSV (10 metrics, `average_all_frames` row last)
     trajectories.csv   the agent's poses per token (long form; `pdms-score` can rescore it)
     failures.csv       token, log, stage, error of every token that could not be scored (valid=False rows)
-    summary.json       means of NC, DAC, TTC, C, EP, PDMS and counts
-    run.json           what produced the folder (agent, checkpoint, split); a resume must match it
+    ec_frames.csv      EPDMS only: what two-frame extended comfort needs of every scored token (see below)
+    summary.json       the metric set, means of NC, DAC, TTC, C, EP, PDMS (EPDMS: NC ... EC, EPDMS) and counts
+    run.json           what produced the folder (agent, checkpoint, split, metric); a resume must match it
     bev/*.png          BEV pictures (with --plots / --plot-token)
+
+Metric sets: `pdms` (NAVSIM v1.1, the default) scores each token on its own. `epdms` (NAVSIM v2.2's one-stage
+EPDMS) needs v2 scenes (a NAVSIM v2.2 metric-cache folder, or the bridge's v2 caches) and pairs tokens of one
+log 0.5 s apart for two-frame extended comfort (EC): the workers write each row with EC empty (its score
+without EC's weight) and the token's `pdms.epdms_frames.ECFrame`; when every task is done the driver pairs the
+scored tokens, computes EC (re-simulating each paired trajectory from its frame) and rewrites `scores.csv`
+with EC and the final scores. A resumed run does this over all its rows, so workers and resumes give the
+table one uninterrupted run gives; until a run ends, `scores.csv` may hold rows without EC.
+
+Caches: `--cache-dir` is the project's scoring-cache folder (missing caches are built into it; default
+`<exp_root>/metric_cache/<split>`, `metric_cache_v2/<split>` for EPDMS) or a folder written by NAVSIM's own
+`run_metric_caching.py` (v1.1, or v2.2 for EPDMS), read through `cache.reader.ScoringCache` and never written:
+the run scores the split's tokens that the folder holds, as NAVSIM's `run_pdm_score.py` does.
 
 Resuming: rows are kept in memory and the CSVs are rewritten atomically (temporary file + `os.replace`) every
 few seconds and at the end, the side files (trajectories, failures) before `scores.csv`. A restarted run keeps
@@ -41,21 +56,28 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-import pdms
-from pdms.csv_io import write_trajectories
-from pdms.results import PDMS, REPORT_KEYS, invalid_row, mean_metrics
+from pdms.csv_io import write_results_csv, write_trajectories
+from pdms.epdms import score_epdms
+from pdms.epdms_frames import add_extended_comfort_rows, read_ec_frames, write_ec_frames
+from pdms.results import EPDMS, PDMS, REPORT_KEYS, TABLES, ResultTable, invalid_row, mean_metrics
 from pdms.resume import (IncrementalResults, ResumeError, check_run_identity, read_resume_state,
                          write_failures)
+from pdms.scenario import ScenarioError
 
 from .agent_registry import AgentSpec
 from .bev import render_bev
-from .cache.reader import ScoringCache, check_scoring_scene
+from .cache.build import CacheConfig
+from .cache.reader import MissingCacheError, ScoringCache, check_scoring_scene
 from .cache.runner import build_caches
 from .eval_workers import EvaluationError, LogTask, iter_local, iter_ray, score_trajectory
 from .paths import DataPaths, resolve_paths
 from .scenes import SceneLoader, load_split
 
-SUMMARY_COLUMNS = PDMS.labelled(REPORT_KEYS)  # (short name, result column): NC, DAC, TTC, C, EP, PDMS
+METRIC_SETS = tuple(TABLES)  # "pdms" (NAVSIM v1.1), "epdms" (NAVSIM v2.2 one-stage)
+SUMMARY_COLUMNS = {  # metric set -> (short name, result column) of the summary
+    "pdms": PDMS.labelled(REPORT_KEYS),  # NC, DAC, TTC, C, EP, PDMS
+    "epdms": EPDMS.labelled(),  # NC, DAC, DDC, TLC, EP, TTC, LK, HC, EC, EPDMS
+}
 
 
 @dataclass(frozen=True)
@@ -68,7 +90,8 @@ class EvalConfig:
     data_root: str | None = None  # OPENSCENE_DATA_ROOT
     maps_root: str | None = None  # NUPLAN_MAPS_ROOT
     exp_root: str | None = None  # NAVSIM_EXP_ROOT
-    cache_dir: str | None = None  # scoring caches; default <exp_root>/metric_cache/<split>
+    metric: str = "pdms"  # "pdms" (NAVSIM v1.1) or "epdms" (NAVSIM v2.2 one-stage EPDMS)
+    cache_dir: str | None = None  # scoring caches or a NAVSIM metric-cache folder; default see default_cache_dir
     out: str | None = None  # output folder; default <exp_root or .>/pdms_eval/<agent>-<split>
     workers: int = 1  # local processes (1 = this process)
     ray_address: str | None = None  # Ray cluster address or "auto"; overrides `workers`
@@ -84,6 +107,8 @@ class EvalConfig:
     progress: bool | None = None  # tqdm bar (None = when stderr is a terminal)
 
     def __post_init__(self) -> None:
+        if self.metric not in METRIC_SETS:
+            raise EvaluationError(f"metric must be one of {', '.join(METRIC_SETS)}, got {self.metric!r}")
         if self.workers < 1:
             raise EvaluationError(f"workers must be >= 1, got {self.workers}")
         if self.batch_size < 1:
@@ -113,7 +138,8 @@ def default_out_dir(cfg: EvalConfig, paths: DataPaths) -> Path:
     base = paths.exp_root if paths.exp_root is not None else Path.cwd()
     agent = cfg.agent.replace(":", "_").replace("/", "_").replace(".", "_")
     split = Path(cfg.split).stem
-    return base / "pdms_eval" / f"{agent}-{split}"
+    suffix = "" if cfg.metric == "pdms" else f"-{cfg.metric}"
+    return base / "pdms_eval" / f"{agent}-{split}{suffix}"
 
 
 def plan_tasks(per_log: Mapping[str, Sequence[str]], done: set[str], chunk: int) -> list[LogTask]:
@@ -128,28 +154,34 @@ def plan_tasks(per_log: Mapping[str, Sequence[str]], done: set[str], chunk: int)
 
 def _run_identity(cfg: EvalConfig, spec: AgentSpec) -> dict[str, Any]:
     return {"agent": spec.path, "agent_kwargs": {k: v for k, v in sorted(spec.kwargs.items()) if k != "device"},
-            "split": cfg.split, "max_scenes": cfg.max_scenes}
+            "split": cfg.split, "max_scenes": cfg.max_scenes, "metric": cfg.metric}
 
 
-def summarize(rows: Sequence[Mapping]) -> dict[str, Any]:
+def summarize(rows: Sequence[Mapping], metric: str = "pdms") -> dict[str, Any]:
     """Means of the metrics over the valid rows (NAVSIM's average row), plus counts."""
-    means = mean_metrics(rows)
+    means = mean_metrics(rows, TABLES[metric])
     return {
+        "metric": metric,
         "scenes": len(rows),
         "valid": int(sum(bool(r["valid"]) for r in rows)),
-        **{short: means[col] for short, col in SUMMARY_COLUMNS},
+        **{short: means[col] for short, col in SUMMARY_COLUMNS[metric]},
     }
 
 
 def format_summary_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
-    """A plain-text table, one line per named summary, metrics in percent (as NAVSIM papers report them)."""
+    """A plain-text table, one line per named summary, metrics in percent (as NAVSIM papers report them).
+    Every summary must be of the same metric set."""
     names = list(summaries)
+    metrics = {summaries[n].get("metric", "pdms") for n in names} or {"pdms"}
+    if len(metrics) > 1:
+        raise ValueError(f"summaries of different metric sets ({', '.join(sorted(metrics))}) in one table")
+    columns = SUMMARY_COLUMNS[metrics.pop()]
     width = max([len("agent")] + [len(n) for n in names])
-    head = f"{'agent':<{width}}  " + "  ".join(f"{s:>6}" for s, _ in SUMMARY_COLUMNS) + "  scenes"
+    head = f"{'agent':<{width}}  " + "  ".join(f"{s:>6}" for s, _ in columns) + "  scenes"
     lines = [head, "-" * len(head)]
     for name in names:
         s = summaries[name]
-        cells = "  ".join(f"{100 * s[k]:6.1f}" if not math.isnan(s[k]) else f"{'nan':>6}" for k, _ in SUMMARY_COLUMNS)
+        cells = "  ".join(f"{100 * s[k]:6.1f}" if not math.isnan(s[k]) else f"{'nan':>6}" for k, _ in columns)
         lines.append(f"{name:<{width}}  {cells}  {s['valid']}/{s['scenes']}")
     return "\n".join(lines)
 
@@ -170,16 +202,23 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     spec = AgentSpec.from_name(cfg.agent, checkpoint=cfg.checkpoint, device=cfg.device, **dict(cfg.agent_kwargs))
     out = Path(cfg.out) if cfg.out else default_out_dir(cfg, paths)
     _check_out_dir(out)
-    cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else paths.default_cache_dir(split.name)
+    table = TABLES[cfg.metric]
+    cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else paths.default_cache_dir(split.name, cfg.metric)
+    reader = ScoringCache(cache_dir, strict=not cfg.build_missing_caches)
 
     per_log = SceneLoader(paths.log_dir(split.data_split), split.scene_filter).get_tokens_list_per_log()
-    order = [t for tokens in per_log.values() for t in tokens]
-    if not order:
+    if not any(per_log.values()):
         raise EvaluationError(f"split {split.name!r} selects no scenes")
+    if reader.is_navsim:
+        per_log = navsim_tokens(reader, per_log, split.name)
+    order = [t for tokens in per_log.values() for t in tokens]
     csv_path, traj_path, fail_path = out / "scores.csv", out / "trajectories.csv", out / "failures.csv"
+    frames_path = out / "ec_frames.csv"
     try:
         check_run_identity(out, _run_identity(cfg, spec))
-        resume = read_resume_state(csv_path, traj_path, fail_path, set(order))
+        frames = read_ec_frames(frames_path) if cfg.metric == "epdms" else {}
+        resume = read_resume_state(csv_path, traj_path, fail_path, set(order), table,
+                                   valid_needs=set(frames) if cfg.metric == "epdms" else None)
     except ResumeError as err:
         raise EvaluationError(str(err)) from None
     if resume.dropped:
@@ -189,33 +228,39 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     todo = {log: [t for t in tokens if t not in done] for log, tokens in per_log.items()}
     todo = {log: tokens for log, tokens in todo.items() if tokens}
 
-    missing = ScoringCache(cache_dir, strict=not cfg.build_missing_caches).missing(todo)
+    missing = reader.missing(todo)
     cache_failures: dict[str, str] = {}
     if missing:
         if not cfg.build_missing_caches:
             raise EvaluationError(f"{len(missing)} scoring caches missing in {cache_dir} (e.g. {missing[0]}); "
                                   f"build them with: navsim-bridge cache --split {cfg.split}")
-        cache_failures = build_caches(paths, split, cache_dir, missing, workers=cfg.workers, progress=cfg.progress)
+        cache_failures = build_caches(paths, split, cache_dir, missing, workers=cfg.workers, progress=cfg.progress,
+                                      config=CacheConfig(metric=cfg.metric))
+    check_metric_fits(ScoringCache(cache_dir, log_capacity=1), todo, cache_failures, cfg.metric)
 
     trajectories = resume.trajectories
     failures = resume.failures
+    frames = {t: f for t, f in frames.items() if t in trajectories}
     log_of = {t: log for log, tokens in per_log.items() for t in tokens}
     failed_rows = []
     for token, reason in cache_failures.items():  # scored invalid here, with the caching error as the reason
-        failed_rows.append(invalid_row(token))
+        failed_rows.append(invalid_row(token, table))
         failures.append({"token": token, "log_name": log_of.get(token, ""), "stage": "cache", "error": reason})
 
     def write_side_files() -> None:
         write_trajectories(traj_path, trajectories)
         write_failures(fail_path, failures)
+        if cfg.metric == "epdms":
+            write_ec_frames(frames_path, frames)
 
     # side files first: a resume trusts scores.csv only where they agree with it (see pdms.resume)
-    store = IncrementalResults(csv_path, order, resume.rows, cfg.flush_interval_s, before_flush=write_side_files)
+    store = IncrementalResults(csv_path, order, resume.rows, cfg.flush_interval_s, before_flush=write_side_files,
+                               table=table)
     if failed_rows:
         store.add(failed_rows)
     skip = done | set(cache_failures)
     tasks = plan_tasks(per_log, skip, chunk=4 * cfg.batch_size)
-    make_worker = (spec, split, paths, cache_dir, cfg.batch_size)
+    make_worker = (spec, split, paths, cache_dir, cfg.batch_size, cfg.metric)
     backend = (iter_ray(tasks, make_worker, cfg.ray_address, cfg.workers, cfg.gpus_per_worker, cfg.ray_timeout_s)
                if cfg.ray_address
                else iter_local(tasks, make_worker, cfg.workers, cfg.gpus))
@@ -225,13 +270,20 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
         for result in backend:
             trajectories.update(result.trajectories)
             failures.extend(result.failures)
+            frames.update(result.frames)
             store.add(result.rows)
             bar.update(len(result.rows))
     finally:
         bar.close()
         store.flush()
     rows = store.rows()
-    summary = summarize(rows)
+    if cfg.metric == "epdms":  # EC pairs tokens across tasks and runs: computed once every row is there
+        try:
+            rows = add_extended_comfort_rows(rows, frames, trajectories)
+        except ScenarioError as err:
+            raise EvaluationError(str(err)) from None
+        write_results_csv(csv_path, rows, table)
+    summary = summarize(rows, cfg.metric)
     summary_path = out / "summary.json"
     tmp = summary_path.with_suffix(".tmp")
     tmp.write_text(json.dumps({"agent": spec.path, "split": split.name, **summary}, indent=2) + "\n")
@@ -239,8 +291,43 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     plots = []
     if cfg.plots or cfg.plot_tokens:
         plots = render_plots(out / "bev", rows, trajectories, ScoringCache(cache_dir, log_capacity=1), per_log,
-                             cfg.plots, cfg.plot_tokens, title=f"{cfg.agent} on {split.name}")
+                             cfg.plots, cfg.plot_tokens, title=f"{cfg.agent} on {split.name}", table=table)
     return EvalResult(out, csv_path, rows, summary, plots, skipped=len(done))
+
+
+def navsim_tokens(reader: ScoringCache, per_log: Mapping[str, Sequence[str]], split_name: str
+                  ) -> dict[str, list[str]]:
+    """The split's tokens that a NAVSIM metric-cache folder holds (NAVSIM's ``run_pdm_score.py`` scores the
+    intersection of the scene loader's and the metric-cache loader's tokens); the others are named on stderr."""
+    have = reader.navsim_files()
+    kept = {log: [t for t in tokens if t in have] for log, tokens in per_log.items()}
+    kept = {log: tokens for log, tokens in kept.items() if tokens}
+    absent = [t for tokens in per_log.values() for t in tokens if t not in have]
+    if not kept:
+        raise EvaluationError(f"the NAVSIM metric-cache folder {reader.cache_dir} holds none of the "
+                              f"{len(absent)} tokens of split {split_name!r}")
+    if absent:
+        print(f"pdms-eval: {len(absent)} token(s) of split {split_name!r} have no metric cache in "
+              f"{reader.cache_dir} (e.g. {absent[0]}); they are not scored", file=sys.stderr)
+    return kept
+
+
+def check_metric_fits(reader: ScoringCache, todo: Mapping[str, Sequence[str]], failed: Mapping[str, str],
+                      metric: str) -> None:
+    """EvaluationError unless the first cache to score serves ``metric`` (EPDMS needs NAVSIM v2 scenes):
+    one line naming the folder, instead of every row failing for the same reason."""
+    token = next((t for tokens in todo.values() for t in tokens if t not in failed), None)
+    if metric != "epdms" or token is None:
+        return
+    log_name = next(log for log, tokens in todo.items() if token in tokens)
+    try:
+        scene = reader.scene(token, log_name)
+    except (MissingCacheError, ValueError):
+        return  # the worker reports this token's own problem
+    if scene.v2 is None:
+        kind = "a NAVSIM v1.1 metric-cache folder" if reader.is_navsim else "a folder of v1.1 scoring caches"
+        raise EvaluationError(f"--metric epdms needs NAVSIM v2 scenes, but {reader.cache_dir} is {kind} (token "
+                              f"{token}); use a NAVSIM v2.2 metric cache or a v2 scoring-cache folder")
 
 
 # ------------------------------------------------------------------------------------------------ pictures
@@ -258,23 +345,30 @@ def pick_plot_tokens(rows: Sequence[Mapping], k: int, chosen: Sequence[str] = ()
 
 
 def render_plots(folder: Path, rows: Sequence[Mapping], trajectories: Mapping[str, np.ndarray], cache: ScoringCache,
-                 per_log: Mapping[str, Sequence[str]], k: int, chosen: Sequence[str], title: str) -> list[Path]:
+                 per_log: Mapping[str, Sequence[str]], k: int, chosen: Sequence[str], title: str,
+                 table: ResultTable = PDMS) -> list[Path]:
     """BEV pictures of the chosen, best and worst tokens, each re-scored with details from its saved trajectory
-    (the simulated states are drawn; the scores equal the rows')."""
+    (the simulated states are drawn; the scores are the rows', EC included for EPDMS)."""
     log_of = {t: log for log, tokens in per_log.items() for t in tokens}
     unknown = [t for t in chosen if t not in log_of]
     if unknown:
         raise EvaluationError(f"--plot-token {unknown[0]} is not a token of this split")
+    by_token = {r["token"]: r for r in rows}
     written = []
     for rank, (token, label) in enumerate(pick_plot_tokens(rows, k, chosen)):
         if token not in trajectories:
             continue  # failed token: nothing to draw
         scenario = cache.scenario(token, log_of[token])
+        scene = check_scoring_scene(cache.scene(token, log_of[token]))
         poses = np.asarray(trajectories[token], dtype=np.float64)
-        result = score_trajectory(check_scoring_scene(pdms.scene_from_dict(scenario)), poses, details=True)
-        scores = {key: float(getattr(result, key)[0]) for key in REPORT_KEYS}
-        simulated = result.details.sim_states[-1] if result.details is not None else None  # candidate = last
+        row = by_token[token]
+        scores = {key: row[column] for key, column in zip(table.keys, table.metric_columns)}
+        if table is EPDMS:
+            simulated = score_epdms(scene, poses[None]).candidate_states[0]
+        else:
+            result = score_trajectory(scene, poses, details=True)
+            simulated = result.details.sim_states[-1] if result.details is not None else None  # candidate = last
         path = folder / f"{rank:02d}_{label}_{token}.png"
-        render_bev(path, scenario, poses, simulated, scores, title=f"{title} · {label} · {token}")
+        render_bev(path, scenario, poses, simulated, scores, title=f"{title} · {label} · {token}", table=table)
         written.append(path)
     return written

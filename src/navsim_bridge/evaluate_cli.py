@@ -1,4 +1,4 @@
-"""`pdms-eval`: evaluate an agent on a split with the PDM score and write NAVSIM's result CSV.
+"""`pdms-eval`: evaluate an agent on a split with the PDM score (v1.1) or EPDMS (v2.2), write NAVSIM's result CSV.
 
 Examples:
 
@@ -7,6 +7,9 @@ Examples:
 
     # constant velocity, scored against existing caches only
     pdms-eval --split navtest --agent cv --data-root $OPENSCENE_DATA_ROOT --cache-dir $NAVSIM_EXP_ROOT/metric_cache/navtest --no-build-caches
+
+    # NAVSIM v2.2's EPDMS against a metric cache written by NAVSIM's own run_metric_caching.py (read-only)
+    pdms-eval --split navtest --agent cv --metric epdms --cache-dir $NAVSIM_EXP_ROOT/metric_cache_v2.2
 
     # any agent class by import path, on a Ray cluster
     pdms-eval --split navtest --agent my_pkg.agents:MyAgent --agent-arg hidden=256 --ray auto
@@ -54,13 +57,20 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--device", help="device for agents that take one, e.g. cpu, cuda, cuda:1 (default: the "
                                        "agent's own default)")
     what.add_argument("--max-scenes", type=int, help="evaluate only the first N scenes of the split")
+    what.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
+                      help="pdms: NAVSIM v1.1's PDM score; epdms: NAVSIM v2.2's extended score (one-stage CSV with "
+                           "the average_all_frames row; needs v2 caches) (default: %(default)s)")
     data = parser.add_argument_group("data")
     data.add_argument("--data-root", help="dataset root with navsim_logs/ and sensor_blobs/ "
                                           "(default: $OPENSCENE_DATA_ROOT)")
     data.add_argument("--maps-root", help="nuPlan maps root (default: $NUPLAN_MAPS_ROOT, else <data-root>/maps)")
     data.add_argument("--exp-root", help="experiment root for default cache and output folders "
                                          "(default: $NAVSIM_EXP_ROOT, else the current directory)")
-    data.add_argument("--cache-dir", help="scoring-cache folder (default: <exp-root>/metric_cache/<split>)")
+    data.add_argument("--cache-dir", help="scoring-cache folder, missing caches built into it (default: "
+                                          "<exp-root>/metric_cache/<split>, with --metric epdms "
+                                          "<exp-root>/metric_cache_v2/<split>); or a folder written by NAVSIM's "
+                                          "run_metric_caching.py (v1.1, v2.2 for EPDMS), read only: the split's "
+                                          "tokens it holds are scored")
     data.add_argument("--no-build-caches", action="store_true",
                       help="fail when a scoring cache is missing instead of building it")
     run = parser.add_argument_group("running")
@@ -94,7 +104,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         cfg = EvalConfig(
             split=args.split, agent=args.agent, checkpoint=args.checkpoint, agent_kwargs=dict(args.agent_arg),
             device=args.device, data_root=args.data_root, maps_root=args.maps_root, exp_root=args.exp_root,
-            cache_dir=args.cache_dir, out=args.out, workers=args.workers, ray_address=args.ray,
+            metric=args.metric, cache_dir=args.cache_dir, out=args.out, workers=args.workers, ray_address=args.ray,
             ray_timeout_s=args.ray_timeout,
             gpus=tuple(g.strip() for g in args.gpus.split(",") if g.strip()) if args.gpus else (),
             gpus_per_worker=args.gpus_per_worker, batch_size=args.batch_size, max_scenes=args.max_scenes, build_missing_caches=not args.no_build_caches,

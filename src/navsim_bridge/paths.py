@@ -68,10 +68,14 @@ class DataPaths:
     def splits_dir(self) -> Path | None:
         return None if self.data_root is None else self.data_root / "splits"
 
-    def default_cache_dir(self, split_name: str) -> Path:
-        """``<exp_root>/metric_cache/<split_name>``, else ``./metric_cache/<split_name>``."""
+    def default_cache_dir(self, split_name: str, metric: str = "pdms") -> Path:
+        """``<exp_root>/metric_cache/<split_name>`` (v1.1 caches, ``metric="pdms"``) or
+        ``<exp_root>/metric_cache_v2/<split_name>`` (v2 caches, ``metric="epdms"``); ``.`` without an exp root."""
         base = self.exp_root if self.exp_root is not None else Path.cwd()
-        return base / "metric_cache" / split_name
+        return base / CACHE_FOLDERS[metric] / split_name
+
+
+CACHE_FOLDERS = {"pdms": "metric_cache", "epdms": "metric_cache_v2"}  # metric set -> default cache folder name
 
 
 def _pick(explicit: str | os.PathLike | None, env_name: str) -> Path | None:

@@ -17,7 +17,8 @@ line and the token, and that token's trajectory is rejected as a whole. Only a f
 
 Result files follow NAVSIM v1.1's ``run_pdm_score.py`` exactly: the pandas index column, the columns of
 :data:`RESULT_COLUMNS` (:data:`pdms.results.PDMS`), invalid rows with NaN metrics and a final ``average`` row (numeric means skipping NaN,
-``valid`` = all rows valid).
+``valid`` = all rows valid). With ``table=pdms.results.EPDMS`` the same functions write and read NAVSIM v2's
+one-stage CSV (its columns, the ``average_all_frames`` row; a valid row may leave EC empty).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from .config import CANDIDATE_SAMPLING
-from .results import PDMS
+from .results import PDMS, ResultTable
 
 NUM_POSES = CANDIDATE_SAMPLING.num_poses  # poses per trajectory (0.5 s .. 4.0 s)
 LONG_COLUMNS = ("token", "step", "x", "y", "heading")
@@ -334,35 +335,37 @@ def write_trajectories(path: str | os.PathLike, trajectories: Mapping[str, np.nd
     atomic_write_text(Path(path), buffer.getvalue())
 
 
-def results_frame(rows: Sequence[Mapping]) -> pd.DataFrame:
-    """Per-token rows (dicts with RESULT_COLUMNS; metrics may be missing for invalid rows) plus the average row.
+def results_frame(rows: Sequence[Mapping], table: ResultTable = PDMS) -> pd.DataFrame:
+    """Per-token rows (dicts with ``table.columns``; metrics may be missing for invalid rows) plus the average row.
 
-    The average row is NAVSIM's: token "average", each metric the mean over rows skipping NaN, valid = all(valid).
-    The metric columns are always present, even when every row is invalid (NAVSIM would then omit them).
+    The average row is NAVSIM's: token "average" (``table.average_token``), each metric the mean over rows
+    skipping NaN, valid = all(valid). The metric columns are always present, even when every row is invalid
+    (NAVSIM would then omit them).
     """
-    records = [{c: row.get(c, math.nan) for c in RESULT_COLUMNS} for row in rows]
-    frame = pd.DataFrame.from_records(records, columns=list(RESULT_COLUMNS))
+    columns = list(table.columns)
+    records = [{c: row.get(c, math.nan) for c in columns} for row in rows]
+    frame = pd.DataFrame.from_records(records, columns=columns)
     frame["token"] = frame["token"].astype(object)
     frame["valid"] = frame["valid"].astype(bool)
-    for column in METRIC_COLUMNS:
+    for column in table.metric_columns:
         frame[column] = frame[column].astype(np.float64)
-    average = {"token": AVERAGE_TOKEN, "valid": bool(frame["valid"].all())}
-    average.update({c: frame[c].mean(skipna=True) for c in METRIC_COLUMNS})
-    average_frame = pd.DataFrame([average], columns=list(RESULT_COLUMNS)).astype(frame.dtypes.to_dict())
+    average = {"token": table.average_token, "valid": bool(frame["valid"].all())}
+    average.update({c: frame[c].mean(skipna=True) for c in table.metric_columns})
+    average_frame = pd.DataFrame([average], columns=columns).astype(frame.dtypes.to_dict())
     return pd.concat([frame, average_frame], ignore_index=True)
 
 
-def format_results_csv(rows: Sequence[Mapping]) -> str:
-    """The text of a NAVSIM result CSV (index column, RESULT_COLUMNS, average row last)."""
-    return results_frame(rows).to_csv(lineterminator="\n")
+def format_results_csv(rows: Sequence[Mapping], table: ResultTable = PDMS) -> str:
+    """The text of a NAVSIM result CSV (index column, ``table.columns``, average row last)."""
+    return results_frame(rows, table).to_csv(lineterminator="\n")
 
 
-def write_results_csv(path: str | os.PathLike, rows: Sequence[Mapping]) -> None:
+def write_results_csv(path: str | os.PathLike, rows: Sequence[Mapping], table: ResultTable = PDMS) -> None:
     """Write a NAVSIM result CSV atomically (temporary file + os.replace)."""
-    atomic_write_text(Path(path), format_results_csv(rows))
+    atomic_write_text(Path(path), format_results_csv(rows, table))
 
 
-def read_results_csv(path: str | os.PathLike) -> list[dict]:
+def read_results_csv(path: str | os.PathLike, table: ResultTable = PDMS) -> list[dict]:
     """Read the per-token rows of a result CSV written by this module or by NAVSIM (average row dropped).
 
     Raises TrajectoryCSVError if the file is not a result CSV or any row is damaged: a row with more or fewer
@@ -387,7 +390,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
     missing = [c for c in ("token", "valid") if c not in columns]
     if missing:
         raise TrajectoryCSVError(f"{path}: not a result CSV (missing column(s) {', '.join(missing)})")
-    metrics = [c for c in METRIC_COLUMNS if c in columns]
+    metrics = [c for c in table.required_columns if c in columns]
     rows, first_line = [], {}
     for line, record in records[1:]:
         where = f"{path} line {line}"
@@ -397,7 +400,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
         token = record[columns["token"]].strip()
         if not token:
             raise TrajectoryCSVError(f"{where}: token is empty")
-        if token == AVERAGE_TOKEN:
+        if token == table.average_token:
             continue
         if token in first_line:
             raise TrajectoryCSVError(f"{where}: token {token} appears twice (first on line {first_line[token]})")
@@ -406,7 +409,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
         if valid not in ("True", "False"):
             raise TrajectoryCSVError(f"{where}: valid must be True or False, got {valid!r}")
         row = {"token": token, "valid": valid == "True"}
-        for column in METRIC_COLUMNS:
+        for column in table.metric_columns:
             text = record[columns[column]].strip() if column in columns else ""
             try:
                 row[column] = math.nan if text == "" else float(text)

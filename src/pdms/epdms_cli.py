@@ -15,12 +15,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-import pandas as pd
-
 from .config import EPDMSConfig
-from .csv_io import atomic_write_text, read_trajectories
-from .epdms import AVERAGE_TOKEN, COLUMNS, add_extended_comfort, mean_row, score_epdms
+from .csv_io import atomic_write_text, format_results_csv, read_trajectories
+from .epdms import AVERAGE_TOKEN, add_extended_comfort, mean_row, score_epdms
 from .results import EPDMS, invalid_row
 
 SUMMARY = EPDMS.labelled()  # (label, column) of every metric, NC ... EC, EPDMS
@@ -28,11 +25,7 @@ SUMMARY = EPDMS.labelled()  # (label, column) of every metric, NC ... EC, EPDMS
 
 def format_epdms_csv(rows: Sequence[dict]) -> str:
     """NAVSIM v2's one-stage result CSV: index column, :data:`pdms.epdms.COLUMNS`, ``average_all_frames`` last."""
-    records = [{c: r.get(c, math.nan) for c in COLUMNS} for r in rows] + [mean_row(rows)]
-    frame = pd.DataFrame.from_records(records, columns=list(COLUMNS))
-    for column in COLUMNS[2:]:
-        frame[column] = frame[column].astype(np.float64)
-    return frame.to_csv(lineterminator="\n")
+    return format_results_csv(rows, EPDMS)
 
 
 def run_epdms(args: argparse.Namespace) -> int:

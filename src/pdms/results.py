@@ -45,6 +45,7 @@ class ResultTable:
     keys: tuple[str, ...]  # metric attributes in the CSV's column order (after token, valid)
     score_label: str  # label of the aggregate ``score`` column
     average_token: str  # token of the mean row NAVSIM appends
+    optional: tuple[str, ...] = ()  # metrics a valid row may leave empty (EPDMS: EC without a predecessor)
 
     @property
     def metric_columns(self) -> tuple[str, ...]:
@@ -58,6 +59,11 @@ class ResultTable:
     def label(self, key: str) -> str:
         return self.score_label if key == "score" else METRICS[key].label
 
+    @property
+    def required_columns(self) -> tuple[str, ...]:
+        """The metric columns every valid row has a finite value in."""
+        return tuple(METRICS[k].column for k in self.keys if k not in self.optional)
+
     def labelled(self, keys: Sequence[str] | None = None) -> tuple[tuple[str, str], ...]:
         """(label, column) of ``keys`` (default: every metric, in column order)."""
         return tuple((self.label(k), METRICS[k].column) for k in (self.keys if keys is None else keys))
@@ -65,7 +71,8 @@ class ResultTable:
 
 PDMS = ResultTable(("nc", "dac", "ep", "ttc", "comfort", "ddc", "score"), "PDMS", "average")  # NAVSIM v1.1
 EPDMS = ResultTable(("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score"), "EPDMS",
-                    "average_all_frames")  # NAVSIM v2.2 one-stage
+                    "average_all_frames", optional=("ec",))  # NAVSIM v2.2 one-stage
+TABLES = {"pdms": PDMS, "epdms": EPDMS}  # metric set name (``--metric``) -> its result table
 PDMS_SUBSCORES = ("nc", "dac", "ep", "ttc", "comfort")  # what the v1.1 PDMS aggregates (DDC has weight 0)
 REPORT_KEYS = ("nc", "dac", "ttc", "comfort", "ep", "score")  # v1.1 in the order NAVSIM papers report it
 

@@ -25,8 +25,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .csv_io import (AVERAGE_TOKEN, METRIC_COLUMNS, TrajectoryCSVError, atomic_write_text, read_results_csv,
-                     read_trajectories, write_results_csv)
+from .csv_io import TrajectoryCSVError, atomic_write_text, read_results_csv, read_trajectories, write_results_csv
+from .results import PDMS, ResultTable
 
 FAILURE_COLUMNS = ("token", "log_name", "stage", "error")  # pdms-eval's failures.csv
 
@@ -44,13 +44,15 @@ class IncrementalResults:
     duration, so that rewriting a large file never takes more than about 5 % of a run; 0 = at every add), and
     always by :meth:`flush`.
     ``before_flush`` is called before each write (e.g. side files that a resume checks the CSV against),
-    ``on_flush`` after it (e.g. to write a problems report alongside).
+    ``on_flush`` after it (e.g. to write a problems report alongside). ``table``: which NAVSIM CSV (v1.1 or
+    v2's one-stage).
     """
 
     def __init__(self, path: str | os.PathLike, order: Sequence[str], existing: Sequence[Mapping] = (),
                  flush_interval_s: float = 5.0, on_flush: Callable[[], None] | None = None,
-                 before_flush: Callable[[], None] | None = None):
+                 before_flush: Callable[[], None] | None = None, table: ResultTable = PDMS):
         self.path = Path(path)
+        self.table = table
         self.flush_interval_s = flush_interval_s  # s between automatic rewrites
         self.on_flush = on_flush
         self.before_flush = before_flush
@@ -85,7 +87,7 @@ class IncrementalResults:
         if self.before_flush is not None:
             self.before_flush()
         start = time.monotonic()
-        write_results_csv(self.path, self.rows())
+        write_results_csv(self.path, self.rows(), self.table)
         self._last_flush = time.monotonic()
         self._last_write_s = self._last_flush - start
         self.writes += 1
@@ -218,11 +220,14 @@ def strip_torn_line(path: Path) -> str | None:
     return data[cut:].decode("utf-8", "replace")
 
 
-def read_resume_state(csv_path: Path, traj_path: Path, fail_path: Path, wanted: set[str]) -> ResumeState:
+def read_resume_state(csv_path: Path, traj_path: Path, fail_path: Path, wanted: set[str],
+                      table: ResultTable = PDMS, valid_needs: set[str] | None = None) -> ResumeState:
     """The finished tokens of a result CSV (restricted to ``wanted``) with their trajectories and failures.
 
     A row of the CSV counts as finished only when it is whole and its side-file entry exists: a valid row
-    needs finite metrics and a trajectory in ``traj_path``, an invalid row a line in ``fail_path``. Any
+    needs finite metrics (``table.optional`` ones may be empty) and a trajectory in ``traj_path`` (and, when
+    ``valid_needs`` is given, its token in it: the entries of a further side file), an invalid row a line in
+    ``fail_path``. Any
     other row (torn, NaN metrics, side entry missing) is dropped and scored again; side entries of tokens
     that are not finished are dropped too, so the rewritten files hold each token once.
     """
@@ -234,10 +239,11 @@ def read_resume_state(csv_path: Path, traj_path: Path, fail_path: Path, wanted: 
             raise ResumeError(f"{csv_path} is not a file")
         torn = strip_torn_line(csv_path)
         torn_token = torn.split(",")[1] if torn and torn.count(",") >= 1 else torn
-        if torn_token and torn_token != AVERAGE_TOKEN:
+        if torn_token and torn_token != table.average_token:
             dropped.append(torn_token)
         try:
-            rows = [r for r in read_results_csv(csv_path) if r["token"] in wanted] if csv_path.stat().st_size else []
+            rows = ([r for r in read_results_csv(csv_path, table) if r["token"] in wanted]
+                    if csv_path.stat().st_size else [])
         except TrajectoryCSVError as err:
             raise ResumeError(f"cannot resume from {csv_path}: {err}; delete {folder} to start over") from None
     trajectories: dict[str, np.ndarray] = {}
@@ -253,8 +259,8 @@ def read_resume_state(csv_path: Path, traj_path: Path, fail_path: Path, wanted: 
     kept: list[dict] = []
     for row in rows:
         if row["valid"]:
-            whole = all(not math.isnan(row[c]) for c in METRIC_COLUMNS)
-            ok = whole and row["token"] in trajectories
+            whole = all(not math.isnan(row[c]) for c in table.required_columns)
+            ok = whole and row["token"] in trajectories and (valid_needs is None or row["token"] in valid_needs)
         else:
             ok = row["token"] in failures
         (kept if ok else dropped).append(row if ok else row["token"])

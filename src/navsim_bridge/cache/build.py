@@ -49,6 +49,7 @@ class CacheConfig:
     include_red_lights: bool = True  # informational field, not read by v1.1 scoring
     include_candidate: bool = True  # log replay as the default candidate
     reference_metric: str = "pdms"  # PDM-Closed's proposal scorer: "pdms" (NAVSIM v1.1) or "epdms" (v2.2)
+    metric: str = "pdms"  # the score the cache serves: "pdms" (v1.1 scenario) or "epdms" (format-2, v2 object)
 
 
 def ego_dict(frame: dict[str, Any]) -> dict[str, Any]:

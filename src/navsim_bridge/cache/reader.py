@@ -7,6 +7,14 @@ token would re-read and decompress its log's file. ``missing`` finds the tokens 
 naming the token, its log and the folder.
 
 The LRU does not notice files rewritten after it read them: make the reader after building missing caches.
+
+The same reader opens a folder written by NAVSIM's own ``run_metric_caching.py`` (v1.1 or v2.2), told apart by
+its layout (``metadata/*.csv`` + ``<log>/<scenario type>/<token>/metric_cache.pkl``, see ``pdms.navsim_cache``):
+the metadata is listed once, and each token's pickle is read when the token is asked for (through
+``pdms.navsim_cache.load_scene``, the restricted unpickler), the last ``log_capacity`` scenes kept. Such a
+folder is read-only for the project (:attr:`ScoringCache.is_navsim`): nothing is ever built into it; its
+tokens and their logs are the ones its metadata lists. :meth:`ScoringCache.scenario` of a NAVSIM cache is the
+scene's interchange dict (``pdms.scene_to_dict``, for privileged agents and pictures).
 """
 from __future__ import annotations
 
@@ -16,7 +24,9 @@ from typing import Mapping, Sequence
 
 import shapely
 
-from pdms import Scene, scene_from_dict
+from pdms import Scene, scene_from_dict, scene_to_dict
+from pdms.navsim_cache import cache_files as navsim_cache_files
+from pdms.navsim_cache import is_metric_cache_dir, load_scene as load_navsim_scene
 
 from . import store
 
@@ -48,9 +58,46 @@ class ScoringCache:
         self.log_capacity = log_capacity
         self.strict = strict
         self._logs: OrderedDict[str, Mapping[str, dict]] = OrderedDict()  # log -> token -> interchange dict
+        self.is_navsim = is_metric_cache_dir(self.cache_dir)  # NAVSIM's own folder: read-only, lazy per token
+        self._navsim_files: dict[str, tuple[str, Path]] | None = None  # token -> (log, metric_cache.pkl)
+        self._navsim_scenes: OrderedDict[str, Scene] = OrderedDict()  # token -> Scene, the last log_capacity
+
+    # ------------------------------------------------------------------------------ NAVSIM metric-cache folders
+
+    def navsim_files(self) -> dict[str, tuple[str, Path]]:
+        """token -> (log, pickle) of a NAVSIM folder, as its metadata lists them (read once)."""
+        if self._navsim_files is None:
+            self._navsim_files = {t: (log, path) for t, log, path in navsim_cache_files(self.cache_dir)}
+        return self._navsim_files
+
+    def navsim_tokens_per_log(self) -> dict[str, list[str]]:
+        """log -> tokens of a NAVSIM folder, in metadata order."""
+        per_log: dict[str, list[str]] = {}
+        for token, (log, _) in self.navsim_files().items():
+            per_log.setdefault(log, []).append(token)
+        return per_log
+
+    def _navsim_scene(self, token: str, log_name: str | None) -> Scene:
+        if token in self._navsim_scenes:
+            self._navsim_scenes.move_to_end(token)
+            return self._navsim_scenes[token]
+        entry = self.navsim_files().get(token)
+        if entry is None:
+            where = f" (log {log_name})" if log_name else ""
+            raise MissingCacheError(f"token {token} has no metric cache in the NAVSIM folder {self.cache_dir}"
+                                    f"{where}")
+        scene = load_navsim_scene(entry[1], token, entry[0])
+        self._navsim_scenes[token] = scene
+        while len(self._navsim_scenes) > self.log_capacity:
+            self._navsim_scenes.popitem(last=False)
+        return scene
+
+    # ------------------------------------------------------------------------------------------------- both
 
     def log(self, log_name: str) -> Mapping[str, dict]:
-        """token -> interchange dict of one log's cache file (empty when it has none)."""
+        """token -> interchange dict of one log's cache file (empty when it has none). Not for NAVSIM folders."""
+        if self.is_navsim:
+            raise TypeError(f"{self.cache_dir} is a NAVSIM metric-cache folder: ask for tokens with scene()")
         if log_name in self._logs:
             self._logs.move_to_end(log_name)
         else:
@@ -61,6 +108,8 @@ class ScoringCache:
 
     def scenario(self, token: str, log_name: str | None = None) -> dict:
         """The interchange dict of ``token`` (from ``log_name``'s file, default: its log in ``log_of``)."""
+        if self.is_navsim:
+            return scene_to_dict(self._navsim_scene(token, log_name or self.log_of.get(token)))
         log_name = log_name or self.log_of.get(token)
         if log_name is None:
             raise MissingCacheError(f"token {token}: its log is not known to the scoring-cache reader of "
@@ -72,12 +121,16 @@ class ScoringCache:
 
     def scene(self, token: str, log_name: str | None = None) -> Scene:
         """The ``pdms.Scene`` of ``token``."""
+        if self.is_navsim:
+            return self._navsim_scene(token, log_name or self.log_of.get(token))
         return scene_from_dict(self.scenario(token, log_name))
 
     __call__ = scene  # a reader is a token -> Scene loader (e.g. for the RFT reward)
 
     def available(self) -> set[str]:
         """The tokens of ``log_of`` that have a scoring cache."""
+        if self.is_navsim:
+            return set(self.navsim_files()) & set(self.log_of)
         have: set[str] = set()
         for log_name in sorted(set(self.log_of.values())):
             have |= set(self.log(log_name))
@@ -85,6 +138,9 @@ class ScoringCache:
 
     def missing(self, per_log: Mapping[str, Sequence[str]]) -> list[str]:
         """Tokens of ``per_log`` (log -> tokens) without a scoring cache, in order. Does not fill the LRU."""
+        if self.is_navsim:
+            files = self.navsim_files()
+            return [t for tokens in per_log.values() for t in tokens if t not in files]
         missing = []
         for log_name, tokens in per_log.items():
             have = self._logs.get(log_name)

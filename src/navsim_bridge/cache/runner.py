@@ -198,7 +198,7 @@ def build_split_cache(
 
 
 def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequence[str], workers: int,
-                 progress: bool | None = None) -> dict[str, str]:
+                 progress: bool | None = None, config: CacheConfig = CacheConfig()) -> dict[str, str]:
     """Build the scoring caches of ``tokens`` (those a ``ScoringCache.missing`` found) before a run reads them.
 
     Returns token -> reason for every scene whose cache could not be built (a run scores it as invalid).
@@ -206,7 +206,7 @@ def build_caches(paths: DataPaths, split: Split, cache_dir: Path, tokens: Sequen
     if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
         raise store.CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
     summary = build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(), cache_dir,
-                                workers=workers, tokens=list(tokens), progress=progress is not False)
+                                workers=workers, tokens=list(tokens), config=config, progress=progress is not False)
     if summary.failures:
         token, log_name, error = summary.failures[0]
         print(f"scoring cache: {len(summary.failures)} scene(s) could not be cached (evaluation scores them as "
