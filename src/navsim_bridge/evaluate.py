@@ -67,7 +67,7 @@ from pdms.scenario import ScenarioError
 from .agent_registry import AgentSpec
 from .bev import render_bev
 from .cache.build import CacheConfig
-from .cache.reader import MissingCacheError, ScoringCache, check_scoring_scene
+from .cache.reader import ScoringCache, ScoringSceneError, check_scoring_scene, check_serves_metric
 from .cache.runner import build_caches
 from .eval_workers import EvaluationError, LogTask, iter_local, iter_ray, score_trajectory
 from .paths import DataPaths, resolve_paths
@@ -314,20 +314,18 @@ def navsim_tokens(reader: ScoringCache, per_log: Mapping[str, Sequence[str]], sp
 
 def check_metric_fits(reader: ScoringCache, todo: Mapping[str, Sequence[str]], failed: Mapping[str, str],
                       metric: str) -> None:
-    """EvaluationError unless the first cache to score serves ``metric`` (EPDMS needs NAVSIM v2 scenes):
-    one line naming the folder, instead of every row failing for the same reason."""
-    token = next((t for tokens in todo.values() for t in tokens if t not in failed), None)
-    if metric != "epdms" or token is None:
+    """EvaluationError unless the first cache to score serves ``metric`` (``cache.reader.check_serves_metric``)."""
+    for log_name, tokens in todo.items():
+        token = next((t for t in tokens if t not in failed), None)
+        if token is None:
+            continue
+        try:
+            check_serves_metric(reader, token, metric, log_name)
+        except ScoringSceneError as err:
+            raise EvaluationError(f"--metric {metric}: {err}") from None
+        except ValueError:  # MissingCacheError, an unreadable cache, ...: the worker reports this token's problem
+            pass
         return
-    log_name = next(log for log, tokens in todo.items() if token in tokens)
-    try:
-        scene = reader.scene(token, log_name)
-    except (MissingCacheError, ValueError):
-        return  # the worker reports this token's own problem
-    if scene.v2 is None:
-        kind = "a NAVSIM v1.1 metric-cache folder" if reader.is_navsim else "a folder of v1.1 scoring caches"
-        raise EvaluationError(f"--metric epdms needs NAVSIM v2 scenes, but {reader.cache_dir} is {kind} (token "
-                              f"{token}); use a NAVSIM v2.2 metric cache or a v2 scoring-cache folder")
 
 
 # ------------------------------------------------------------------------------------------------ pictures

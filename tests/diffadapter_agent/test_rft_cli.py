@@ -80,12 +80,16 @@ def test_options_map_onto_the_configs():
     assert defaults.rft.betas == (0.9, 0.95) and defaults.rft.grad_clip == 1.0 and defaults.rft.epochs == 10
     assert (defaults.rft.anchors.bc_weight, defaults.rft.anchors.ref_weight) == (0.1, 0.05)
     assert defaults.reward.weights == (5.0, 5.0, 2.0) and defaults.rft.grpo.group_size == 8
+    assert defaults.reward.metric == "pdms"
+    epdms = config_from_args(build_parser().parse_args(["--sft-checkpoint", "x", "--metric", "epdms"]))
+    assert epdms.reward.metric == "epdms" and type(epdms.reward.scorer_config()).__name__ == "EPDMSConfig"
 
 
 @pytest.mark.parametrize("argv, message", [
     (["--sft-checkpoint", "/does/not/exist"], "checkpoint not found"),
     (["--sft-checkpoint", "x", "--reward-weights", "5,5"], "reward weights"),
     (["--sft-checkpoint", "x", "--group-size", "1"], "group_size"),
+    (["--sft-checkpoint", "x", "--metric", "epdms", "--reward-weights", "10,5,2"], "apply to PDMS only"),
 ])
 def test_errors_are_one_line(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "o")]) == 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 import pdms
 from diffadapter_agent.training.rft.rewards import PDMSReward, RewardConfig, parse_weights
+from pdms.epdms import score_epdms
 
 GOLDEN = Path(__file__).resolve().parents[3] / "shared" / "golden" / "pdms-v1.1" / "scenarios.jsonl.gz"  # ../shared
 
@@ -88,3 +90,50 @@ def test_bad_inputs_are_named(golden):
     for text in ("5,5", "a,b,c", "-1,5,2"):
         with pytest.raises(ValueError, match="weights"):
             parse_weights(text)
+
+
+NAVSIM_V22 = Path(__file__).resolve().parents[3] / "shared" / "golden" / "navsim-world" / "v2.2" / "metric_cache"
+FILTER_LOG = "synth-0078-00003-intersection"  # the logged human fails TLC there: the filter sets it to 1
+
+
+def test_epdms_reward_is_each_candidates_epdms_without_ec_human_filter_on(tmp_path):
+    """EPDMS reward read straight from NAVSIM's own v2.2 folder (ScoringCache): each candidate's reward is its
+    EPDMS scored alone (EC left out, the weight dropped to 14), with the human filter as NAVSIM applies it."""
+    if not NAVSIM_V22.exists():
+        pytest.skip(f"golden set not found at {NAVSIM_V22}")
+    from navsim_bridge.cache.reader import ScoringCache
+
+    cache = ScoringCache(NAVSIM_V22)
+    tokens = [t for t, (log, _) in cache.navsim_files().items() if log == FILTER_LOG][:3]
+    scenes = {t: cache.scene(t) for t in tokens}
+    rng = np.random.default_rng(0)
+    poses = np.zeros((3, 5, 8, 3))
+    for b, token in enumerate(tokens):  # constant speed along the ego heading, different speeds per candidate
+        speed = np.hypot(*scenes[token].ego.velocity)
+        for g in range(5):
+            poses[b, g, :, 0] = (speed * rng.uniform(0.3, 1.5)) * 0.5 * np.arange(1, 9)
+    reward = PDMSReward(cache, RewardConfig(metric="epdms"))
+    out = reward(tokens, poses)
+    assert out.reward.shape == (3, 5)
+    filtered = 0
+    for b, token in enumerate(tokens):
+        for g in range(5):
+            alone = score_epdms(scenes[token], poses[b, g])
+            assert math.isnan(alone.ec[0])
+            assert out.reward[b, g] == alone.score[0] and out.comfort[b, g] == alone.hc[0]
+            mult = alone.nc[0] * alone.dac[0] * alone.ddc[0] * alone.tlc[0]
+            weighted = (5 * alone.ep[0] + 5 * alone.ttc[0] + 2 * alone.lk[0] + 2 * alone.hc[0]) / 14
+            assert out.reward[b, g] == pytest.approx(mult * weighted, abs=1e-12)
+        filtered += "tlc" in score_epdms(scenes[token], poses[b]).overridden
+    assert filtered >= 1  # the filter did act on this log
+    np.testing.assert_array_equal(out.score, out.reward)
+    assert len(np.unique(out.reward)) > 3
+
+
+def test_epdms_reward_config():
+    assert isinstance(RewardConfig(metric="epdms").scorer_config(), pdms.EPDMSConfig)
+    assert isinstance(RewardConfig().scorer_config(), pdms.PDMSConfig)
+    with pytest.raises(ValueError, match="apply to PDMS only"):
+        RewardConfig(metric="epdms", progress_weight=10.0)
+    with pytest.raises(ValueError, match="metric"):
+        RewardConfig(metric="v3")

@@ -4,9 +4,10 @@
   ``<exp_root or out>/feature_cache/<split>``), its missing entries built first -- under torchrun every rank builds
   a disjoint share, all wait at a barrier, then every rank lists the same entries.
 * :func:`scoring_scenes`: a ``navsim_bridge.cache.ScoringCache`` (token -> ``pdms.Scene``) of the split's caches
-  (default ``<exp_root or .>/metric_cache/<split>``); the missing caches are built first by rank 0 (one file per
-  log, so they are not split between ranks) while the others wait. SFT scores its validation PDMS with them,
-  RFT its rewards and evaluations.
+  (default ``<exp_root or .>/metric_cache/<split>``, ``metric_cache_v2/<split>`` for EPDMS); the missing caches
+  are built first by rank 0 (one file per log, so they are not split between ranks) while the others wait. A
+  folder written by NAVSIM's own ``run_metric_caching.py`` is read as it is (nothing is built into it; tokens
+  it lacks are left out). SFT scores its validation PDMS with them, RFT its rewards and evaluations.
 * :func:`hold_out_logs`: SFT's validation split when none is given (whole logs, never a log on both sides).
 """
 
@@ -17,6 +18,7 @@ from typing import Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from navsim_bridge.cache.build import CacheConfig
 from navsim_bridge.cache.reader import ScoringCache
 from navsim_bridge.cache.runner import build_caches
 
@@ -53,17 +55,21 @@ def feature_entries(cache: FeatureCache, agent: Any, split: Any, paths: Any, max
 
 
 def scoring_scenes(entries: Sequence[CacheEntry], paths: Any, split: Any, cache_dir: Path, workers: int = 1,
-                   progress: Optional[bool] = None, dist: DistInfo = DistInfo()) -> ScoringCache:
-    """The scoring scenes of ``entries``, building their missing scoring caches in ``cache_dir`` first.
+                   progress: Optional[bool] = None, dist: DistInfo = DistInfo(), metric: str = "pdms") -> ScoringCache:
+    """The scoring scenes of ``entries``, building their missing scoring caches in ``cache_dir`` first (the
+    caches ``metric`` needs: v1.1 for "pdms", v2 for "epdms"; never into a NAVSIM metric-cache folder).
 
     Collective under torchrun: rank 0 builds the missing caches (with ``workers`` processes) while the others
-    wait. Tokens whose cache could not be built are absent from ``ScoringCache.available``.
+    wait. Tokens whose cache could not be built (or that a NAVSIM folder lacks) are absent from
+    ``ScoringCache.available``.
     """
     if dist.is_main:
         per_log = {log: [e.token for e in group] for log, group in entries_by_log(entries).items()}
-        missing = ScoringCache(cache_dir).missing(per_log)
+        reader = ScoringCache(cache_dir)
+        missing = [] if reader.is_navsim else reader.missing(per_log)
         if missing:
-            build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress)
+            build_caches(paths, split, cache_dir, missing, workers=workers, progress=progress,
+                         config=CacheConfig(metric=metric))
     barrier(dist)
     return ScoringCache(cache_dir, {e.token: e.log_name for e in entries})  # token -> pdms.Scene, LRU over logs
 

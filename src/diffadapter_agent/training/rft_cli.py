@@ -1,4 +1,4 @@
-"""`diffadapter-rft`: DiffGRPO reinforcement fine-tuning of an SFT checkpoint with PDMS rewards.
+"""`diffadapter-rft`: DiffGRPO reinforcement fine-tuning of an SFT checkpoint with PDMS (or EPDMS) rewards.
 
 Thin wrapper over :func:`diffadapter_agent.training.rft.run.run_rft`; every option maps to one field of ``RunConfig``,
 ``RFTConfig``, ``GRPOConfig``, ``AnchorConfig`` or ``RewardConfig`` (docs/diffgrpo.md).
@@ -28,6 +28,10 @@ examples:
 
   # ReCogDrive's shaped reward (EP weight 10) and a stronger behaviour-cloning anchor
   diffadapter-rft --sft-checkpoint runs/sft --split navtrain --reward-weights 10,5,2 --bc-weight 1.0
+
+  # NAVSIM v2.2's EPDMS as the reward, scored against a metric cache written by NAVSIM's run_metric_caching.py
+  diffadapter-rft --sft-checkpoint runs/sft --split navtrain --metric epdms \\
+      --scoring-cache $NAVSIM_EXP_ROOT/metric_cache_v2.2_navtrain --out runs/rft_epdms
 
   # the paper's 8 GPUs: 8 scenes per step on each rank = global batch 64 (rank 0 writes --out)
   torchrun --standalone --nproc_per_node 8 -m diffadapter_agent.training.rft_cli --sft-checkpoint runs/sft \\
@@ -61,7 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--feature-cache", help="feature cache of --split (default: <exp-root or out>/feature_cache/"
                    "<split>; point it at the SFT run's cache to reuse it)")
     d.add_argument("--scoring-cache", help="scoring caches of --split (default: <exp-root or .>/metric_cache/"
-                   "<split>; missing ones are built)")
+                   "<split>, with --metric epdms metric_cache_v2/<split>; missing ones are built), or a folder "
+                   "written by NAVSIM's run_metric_caching.py (v1.1, v2.2 for EPDMS), read as it is (tokens it "
+                   "lacks are left out)")
     d.add_argument("--cache-workers", type=int, default=1, help="processes for building missing scoring caches")
 
     t = p.add_argument_group("optimisation (epochs, batch, lr, weight decay, clipping: the paper's RFT values)")
@@ -111,8 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "transitions, normalised units (default: 0.04)")
     g.add_argument("--logprob-std-floor", type=float, default=0.1, help="std floor of the log-density used "
                    "for the gradient (default: 0.1)")
+    g.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
+                   help="reward: pdms (NAVSIM v1.1 PDMS) or epdms (NAVSIM v2.2 EPDMS of each candidate, two-frame "
+                        "extended comfort left out, human filter on; needs v2 scoring caches) (default: pdms)")
     g.add_argument("--reward-weights", default="5,5,2", help="PDMS aggregation weights EP,TTC,C of the "
-                   "reward: 5,5,2 (NAVSIM, default) or 10,5,2 (ReCogDrive); logs always show 5:5:2 PDMS")
+                   "reward: 5,5,2 (NAVSIM, default) or 10,5,2 (ReCogDrive); logs always show 5:5:2 PDMS "
+                   "(PDMS only)")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue an existing run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -140,7 +150,7 @@ def config_from_args(args: argparse.Namespace):
         scoring_cache=args.scoring_cache, eval_split=args.eval_split, max_scenes=args.max_scenes,
         eval_scenes=args.eval_scenes, device=args.device, cache_workers=args.cache_workers,
         resume=not args.no_resume, progress=False if args.no_progress else None, rft=rft,
-        reward=RewardConfig(progress_weight=ep, ttc_weight=ttc, comfort_weight=comfort))
+        reward=RewardConfig(metric=args.metric, progress_weight=ep, ttc_weight=ttc, comfort_weight=comfort))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -168,3 +168,15 @@ def check_scoring_scene(scene: Scene) -> Scene:
                                 f"nearest map polygon (a cache holds the map within 100 m); the poses and the map "
                                 f"disagree on units or frame")
     return scene
+
+
+def check_serves_metric(cache: ScoringCache, token: str, metric: str, log_name: str | None = None) -> None:
+    """ScoringSceneError unless the scoring cache of ``token`` can be scored with ``metric`` ("pdms" or
+    "epdms"): EPDMS needs NAVSIM v2 scenes (a v2.2 metric-cache folder, or the bridge's v2 caches). One line
+    naming the folder, where otherwise every scene would fail for the same reason."""
+    if metric != "epdms":
+        return
+    if cache.scene(token, log_name).v2 is None:
+        kind = "a NAVSIM v1.1 metric-cache folder" if cache.is_navsim else "a folder of v1.1 scoring caches"
+        raise ScoringSceneError(f"EPDMS needs NAVSIM v2 scenes, but {cache.cache_dir} is {kind} (token {token}); "
+                                f"use a NAVSIM v2.2 metric cache or a v2 scoring-cache folder")

@@ -1,4 +1,4 @@
-"""PDMS rewards for groups of sampled trajectories, with the scoring caches held in memory.
+"""PDM-score rewards (NAVSIM v1.1 PDMS or v2.2 EPDMS) for groups of sampled trajectories, scoring caches in memory.
 
 The G candidates of a scene are scored together with its PDM-Closed reference (``pdms.score_batch``, which
 also batches the simulation across the scenes of a step), and EP is normalised per (reference, candidate) pair,
@@ -8,6 +8,23 @@ candidates of its group, and equals ``pdms.score(scene, candidates)`` row for ro
 The reward weights are a config option: NAVSIM's 5:5:2 (EP:TTC:C) by default, ReCogDrive's 10:5:2 on request.
 Whatever the reward weights, the logged ``score`` is the evaluation PDMS (5:5:2), so reward shaping shows up as
 a gap between the two rather than as a silently inflated metric.
+
+**EPDMS** (``RewardConfig(metric="epdms")``, ``diffadapter-rft --metric epdms``): each candidate's reward is its
+NAVSIM v2.2 one-stage EPDMS (``pdms.epdms.score_epdms`` of the group against the scene's PDM-Closed reference),
+with two choices where a GRPO group differs from NAVSIM's evaluation:
+
+* two-frame extended comfort (EC) is left out, its weight dropped (``(5 EP + 5 TTC + 2 LK + 2 HC) / 14`` under
+  the multipliers, what NAVSIM gives a token without a predecessor): EC compares a plan with the plan made
+  0.5 s earlier in the same log, and the G candidates of a group are siblings of one frame, not consecutive
+  frames;
+* the human-penalty filter is on, as NAVSIM applies it: a metric the logged human fails (exactly 0) is 1 for
+  every candidate of that scene, so the reward does not punish what the log itself does.
+
+EP is normalised per (reference, candidate) pair, so here too a candidate's reward does not depend on its
+siblings. NAVSIM v2.2 fixes the weights (``--reward-weights`` is for PDMS only). The logged sub-scores keep
+the PDMS names: ``nc``, ``dac``, ``ep``, ``ttc`` are EPDMS's (after the filter), ``comfort`` is history
+comfort (HC), and ``score`` is the reward's EPDMS. Scenes must be NAVSIM v2 scenes (a v2.2 metric-cache folder
+or the bridge's v2 caches).
 
 Scoring caches (``pdms.Scene`` objects) come from a ``loader(token)`` -- typically the split's scoring-cache
 reader -- and are kept in an LRU of ``cache_capacity`` scenes, so an epoch over a split that fits reads every
@@ -25,27 +42,35 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 
 import pdms
+from pdms.epdms import score_epdms
 from pdms.results import PDMS_SUBSCORES
 
 if TYPE_CHECKING:
-    from pdms import PDMSConfig, Scene
+    from pdms import EPDMSConfig, PDMSConfig, Scene
 
 EVAL_WEIGHTS = (5.0, 5.0, 2.0)  # EP : TTC : comfort of the official NAVSIM v1 PDMS
+METRICS = ("pdms", "epdms")  # NAVSIM v1.1 PDMS, NAVSIM v2.2 EPDMS
 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward = PDMS with configurable aggregation weights."""
+    """Reward = PDMS with configurable aggregation weights, or NAVSIM v2.2's EPDMS (its own weights)."""
 
-    progress_weight: float = 5.0  # [-] EP weight (ReCogDrive: 10)
-    ttc_weight: float = 5.0  # [-] TTC weight
-    comfort_weight: float = 2.0  # [-] comfort weight
+    metric: str = "pdms"  # "pdms" (NAVSIM v1.1) or "epdms" (NAVSIM v2.2 one-stage, EC left out)
+    progress_weight: float = 5.0  # [-] EP weight (ReCogDrive: 10); PDMS only
+    ttc_weight: float = 5.0  # [-] TTC weight; PDMS only
+    comfort_weight: float = 2.0  # [-] comfort weight; PDMS only
     cache_capacity: int = 4096  # [scenes] scoring caches kept in memory (LRU)
 
     def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"reward metric must be one of {', '.join(METRICS)}, got {self.metric!r}")
         weights = (self.progress_weight, self.ttc_weight, self.comfort_weight)
         if any(w < 0 for w in weights) or sum(weights) <= 0:
             raise ValueError(f"reward weights (EP, TTC, C) must be >= 0 with a positive sum, got {weights}")
+        if self.metric == "epdms" and weights != EVAL_WEIGHTS:
+            raise ValueError(f"reward weights {weights} apply to PDMS only; the EPDMS reward uses NAVSIM v2.2's "
+                             "weights (EP 5, TTC 5, LK 2, HC 2)")
         if self.cache_capacity < 1:
             raise ValueError(f"cache_capacity ({self.cache_capacity}) must be >= 1")
 
@@ -53,10 +78,12 @@ class RewardConfig:
     def weights(self) -> tuple[float, float, float]:
         return (self.progress_weight, self.ttc_weight, self.comfort_weight)
 
-    def pdms_config(self) -> "PDMSConfig":
-        """The scorer configuration that computes this reward."""
+    def scorer_config(self) -> "PDMSConfig | EPDMSConfig":
+        """The scorer configuration that computes this reward: a ``PDMSConfig`` or an ``EPDMSConfig``."""
+        if self.metric == "epdms":
+            return pdms.EPDMSConfig()
         return pdms.PDMSConfig(progress_weight=self.progress_weight, ttc_weight=self.ttc_weight,
-                          comfort_weight=self.comfort_weight)
+                               comfort_weight=self.comfort_weight)
 
 
 def parse_weights(text: str) -> tuple[float, float, float]:
@@ -79,13 +106,13 @@ def parse_weights(text: str) -> tuple[float, float, float]:
 class GroupScores:
     """Rewards and sub-scores of b groups of g candidates; every array has shape (b, g)."""
 
-    reward: np.ndarray  # PDMS under the reward weights
-    score: np.ndarray  # PDMS under the evaluation weights (5:5:2)
+    reward: np.ndarray  # PDMS under the reward weights (EPDMS: the EPDMS without EC)
+    score: np.ndarray  # PDMS under the evaluation weights (5:5:2) (EPDMS: = reward)
     nc: np.ndarray
     dac: np.ndarray
     ep: np.ndarray
     ttc: np.ndarray
-    comfort: np.ndarray
+    comfort: np.ndarray  # EPDMS: history comfort (HC)
 
     def means(self) -> dict[str, float]:
         """Mean of every array (what the step log records)."""
@@ -120,12 +147,13 @@ class SceneCache:
 
 
 class PDMSReward:
-    """Scores groups of trajectories with ``pdms.score``: one batched call per scene."""
+    """Scores groups of trajectories with ``pdms.score`` (one batched call per step) or, for EPDMS,
+    ``pdms.epdms.score_epdms`` (one call per scene)."""
 
     def __init__(self, loader: Callable[[str], "Scene"], config: RewardConfig = RewardConfig()) -> None:
         self.config = config
         self.scenes = SceneCache(loader, config.cache_capacity)
-        self._reward_cfg = config.pdms_config()
+        self._reward_cfg = config.scorer_config()
         self._same_as_eval = tuple(config.weights) == EVAL_WEIGHTS
         self._eval_cfg = pdms.PDMSConfig()
 
@@ -140,6 +168,8 @@ class PDMSReward:
             bad = [tokens[i] for i in range(len(tokens)) if not np.isfinite(trajectories[i]).all()]
             raise ValueError(f"trajectories of token(s) {bad[:5]} contain NaN or Inf")
         scenes = [self.scenes.get(token) for token in tokens]
+        if self.config.metric == "epdms":
+            return self._epdms(scenes, trajectories)
         results = pdms.score_batch(list(zip(scenes, trajectories)), self._reward_cfg)
         rows: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "score", *PDMS_SUBSCORES)}
         for result in results:
@@ -151,3 +181,13 @@ class PDMSReward:
             for name in PDMS_SUBSCORES:
                 rows[name].append(getattr(result, name))
         return GroupScores(**{k: np.stack(v).astype(np.float64) for k, v in rows.items()})
+
+    def _epdms(self, scenes: Sequence["Scene"], trajectories: np.ndarray) -> GroupScores:
+        rows: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "nc", "dac", "ep", "ttc", "comfort")}
+        for scene, group in zip(scenes, trajectories):
+            result = score_epdms(scene, group, self._reward_cfg)  # EC NaN: its weight is dropped
+            rows["reward"].append(result.score)
+            for name, key in (("nc", "nc"), ("dac", "dac"), ("ep", "ep"), ("ttc", "ttc"), ("comfort", "hc")):
+                rows[name].append(getattr(result, key))
+        arrays = {k: np.stack(v).astype(np.float64) for k, v in rows.items()}
+        return GroupScores(score=arrays["reward"].copy(), **arrays)

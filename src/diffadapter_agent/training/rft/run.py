@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from navsim_bridge.cache.reader import check_serves_metric
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import load_split
 
@@ -53,9 +54,10 @@ class RunConfig:
     maps_root: str | None = None  # NUPLAN_MAPS_ROOT
     exp_root: str | None = None  # NAVSIM_EXP_ROOT
     feature_cache: str | None = None  # default <exp_root or out>/feature_cache/<split>
-    scoring_cache: str | None = None  # default <exp_root or .>/metric_cache/<split>
+    scoring_cache: str | None = None  # default <exp_root or .>/metric_cache/<split> (EPDMS: metric_cache_v2/), or
+    # a NAVSIM metric-cache folder (v1.1; v2.2 for EPDMS), read as it is
     eval_split: str | None = None  # evaluated (deterministic sampling) at every epoch end; None = no evaluation
-    eval_scoring_cache: str | None = None  # default <exp_root or .>/metric_cache/<eval_split>
+    eval_scoring_cache: str | None = None  # default <exp_root or .>/metric_cache/<eval_split> (EPDMS: metric_cache_v2/)
     max_scenes: int | None = None  # use only the first N scenes of the split
     eval_scenes: int | None = None  # evaluate only the first N scenes of eval_split
     device: str = "auto"  # "auto" = cuda:LOCAL_RANK if available, else cpu (distributed.resolve_device)
@@ -93,7 +95,7 @@ class AgentCheckpointer:
 
 def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | None, scoring_root: Path | None,
                 max_scenes: int | None, workers: int, progress: bool | None, out: Path,
-                dist: DistInfo = DistInfo()):
+                dist: DistInfo = DistInfo(), metric: str = "pdms"):
     """Feature cache entries and scoring scenes of one split; tokens without either are dropped (reported).
 
     Collective under torchrun (``dist``): the ranks share the missing features, rank 0 builds missing scoring
@@ -102,8 +104,8 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
     split = load_split(split_name, paths.data_root, paths.devkit_root)
     fcache = feature_cache(agent, split, paths, feature_root, out)
     entries = feature_entries(fcache, agent, split, paths, max_scenes, progress, dist)
-    scenes = scoring_scenes(entries, paths, split, scoring_root or paths.default_cache_dir(split.name),
-                            workers=workers, progress=progress, dist=dist)
+    scenes = scoring_scenes(entries, paths, split, scoring_root or paths.default_cache_dir(split.name, metric),
+                            workers=workers, progress=progress, dist=dist, metric=metric)
     have = scenes.available()
     kept = [e for e in entries if e.token in have]
     if len(kept) < len(entries) and dist.is_main:
@@ -111,6 +113,7 @@ def split_data(agent: Any, split_name: str, paths: Any, feature_root: Path | Non
               f"and are left out")
     if not kept:
         raise ValueError(f"split {split.name!r} has no scene with both features and a scoring cache")
+    check_serves_metric(scenes, kept[0].token, metric, kept[0].log_name)  # EPDMS: v2 scenes, one-line error
     by_token = {e.token: e for e in kept}
 
     def features(token: str) -> Any:
@@ -141,15 +144,15 @@ def _run(cfg: RunConfig, info: DistInfo) -> RunResult:
     tokens, features, scenes = split_data(
         agent, cfg.split, paths, Path(cfg.feature_cache) if cfg.feature_cache else None,
         Path(cfg.scoring_cache) if cfg.scoring_cache else None, cfg.max_scenes, cfg.cache_workers, cfg.progress, out,
-        info)
+        info, cfg.reward.metric)
     eval_tokens: Sequence[str] = ()
     eval_reward = None
     if cfg.eval_split:
         eval_tokens, eval_features, eval_scenes = split_data(
             agent, cfg.eval_split, paths, None,
             Path(cfg.eval_scoring_cache) if cfg.eval_scoring_cache else None, cfg.eval_scenes, cfg.cache_workers,
-            cfg.progress, out, info)
-        eval_reward = PDMSReward(eval_scenes, RewardConfig())
+            cfg.progress, out, info, cfg.reward.metric)
+        eval_reward = PDMSReward(eval_scenes, RewardConfig(metric=cfg.reward.metric))
         features = _chain_features(features, eval_features, set(tokens))
 
     policy = ModelPolicy(agent.model)
