@@ -56,11 +56,11 @@ METRICS = ("pdms", "epdms")  # NAVSIM v1.1 PDMS, NAVSIM v2.2 EPDMS
 class RewardConfig:
     """Reward = PDMS with configurable aggregation weights, or NAVSIM v2.2's EPDMS (its own weights)."""
 
-    metric: str = "pdms"  # "pdms" (NAVSIM v1.1) or "epdms" (NAVSIM v2.2 one-stage, EC left out)
     progress_weight: float = 5.0  # [-] EP weight (ReCogDrive: 10); PDMS only
     ttc_weight: float = 5.0  # [-] TTC weight; PDMS only
     comfort_weight: float = 2.0  # [-] comfort weight; PDMS only
     cache_capacity: int = 4096  # [scenes] scoring caches kept in memory (LRU)
+    metric: str = "pdms"  # "pdms" (NAVSIM v1.1) or "epdms" (NAVSIM v2.2 one-stage, EC left out)
 
     def __post_init__(self) -> None:
         if self.metric not in METRICS:
