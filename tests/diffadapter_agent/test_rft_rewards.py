@@ -137,3 +137,29 @@ def test_epdms_reward_config():
         RewardConfig(metric="epdms", progress_weight=10.0)
     with pytest.raises(ValueError, match="metric"):
         RewardConfig(metric="v3")
+
+
+def test_scoring_scenes_read_a_navsim_folder_as_it_is(tmp_path, monkeypatch):
+    """RFT's scoring scenes from NAVSIM's own folder: nothing is built into it, the tokens it lacks are left out,
+    and a v1.1 folder under the EPDMS reward is a one-line error."""
+    if not NAVSIM_V22.exists():
+        pytest.skip(f"golden set not found at {NAVSIM_V22}")
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pdms"))
+    from navsim_world import cache_subset, log_tokens
+
+    from diffadapter_agent.agent.feature_cache import CacheEntry
+    from diffadapter_agent.training import data
+    from navsim_bridge.cache.reader import ScoringSceneError, check_serves_metric
+
+    monkeypatch.setattr(data, "build_caches", lambda *a, **k: pytest.fail("built into a NAVSIM folder"))
+    tokens = log_tokens("v2.2", FILTER_LOG)
+    entries = [CacheEntry(FILTER_LOG, t) for t in tokens]
+    scenes = data.scoring_scenes(entries, None, None, cache_subset("v2.2", tokens[:3], tmp_path / "v22"),
+                                 metric="epdms")
+    assert scenes.available() == set(tokens[:3])
+    check_serves_metric(scenes, tokens[0], "epdms")
+    old = data.scoring_scenes(entries, None, None, cache_subset("v1.1", tokens[:1], tmp_path / "v11"))
+    with pytest.raises(ScoringSceneError, match="EPDMS needs NAVSIM v2 scenes.*NAVSIM v1.1 metric-cache folder"):
+        check_serves_metric(old, tokens[0], "epdms")
