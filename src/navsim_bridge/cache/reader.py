@@ -45,7 +45,7 @@ class ScoringCache:
     """token -> interchange dict (:meth:`scenario`) or ``pdms.Scene`` (:meth:`scene`) of a cache folder.
 
     ``log_of``: token -> log name, for the tokens asked for without their log. ``log_capacity``: logs kept
-    decoded. ``strict``: a cache file that exists but cannot be read raises ``store.CacheStoreError`` naming it
+    decoded (of a NAVSIM folder: scenes kept). ``strict``: a cache file that exists but cannot be read raises ``store.CacheStoreError`` naming it
     (and so does a folder that is not a directory); otherwise its tokens count as missing.
     """
 
@@ -70,13 +70,6 @@ class ScoringCache:
             self._navsim_files = {t: (log, path) for t, log, path in navsim_cache_files(self.cache_dir)}
         return self._navsim_files
 
-    def navsim_tokens_per_log(self) -> dict[str, list[str]]:
-        """log -> tokens of a NAVSIM folder, in metadata order."""
-        per_log: dict[str, list[str]] = {}
-        for token, (log, _) in self.navsim_files().items():
-            per_log.setdefault(log, []).append(token)
-        return per_log
-
     def _navsim_scene(self, token: str, log_name: str | None) -> Scene:
         if token in self._navsim_scenes:
             self._navsim_scenes.move_to_end(token)
@@ -92,7 +85,7 @@ class ScoringCache:
             self._navsim_scenes.popitem(last=False)
         return scene
 
-    # ------------------------------------------------------------------------------------------------- both
+    # ------------------------------------------------------------------------------------ either kind of folder
 
     def log(self, log_name: str) -> Mapping[str, dict]:
         """token -> interchange dict of one log's cache file (empty when it has none). Not for NAVSIM folders."""
