@@ -1,6 +1,7 @@
 """pdms-eval end to end on a tiny synthetic navtest: CSV format, resume, privileged baselines, errors, workers."""
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -127,3 +128,25 @@ def test_ray_local_gives_the_same_table_as_one_process(cv_run, tmp_path):
     trajs = [pd.read_csv(dirs[d] / "trajectories.csv").sort_values(["token", "step"]).reset_index(drop=True)
              for d in ("ray", "one")]
     pd.testing.assert_frame_equal(*trajs, check_exact=True)
+
+
+def test_epdms_builds_v2_caches_of_its_own_and_a_folder_serves_one_metric(world, cv_run, tmp_path, capsys):
+    """--metric epdms on the synthetic world: the bridge builds v2 caches in their own default folder, the CSV
+    has NAVSIM v2's one-stage columns; the PDMS run's v1 folder given to an EPDMS run, and the v2 folder given
+    to a PDMS run, are one-line errors."""
+    from pdms.epdms import COLUMNS as EPDMS_COLUMNS
+
+    cfg, _ = cv_run
+    exp = tmp_path / "exp"
+    base = ["--split", "navtest", "--agent", "cv", "--data-root", str(world), "--no-progress"]
+    assert cli_main(base + ["--metric", "epdms", "--exp-root", str(exp)]) == 0
+    frame = pd.read_csv(exp / "pdms_eval" / "cv-navtest-epdms" / "scores.csv", index_col=0)
+    assert list(frame.columns) == list(EPDMS_COLUMNS) and frame.iloc[-1]["token"] == "average_all_frames"
+    assert len(frame) == 7 and frame.iloc[:-1]["valid"].all()
+    assert (exp / "metric_cache_v2" / "navtest").is_dir() and not (exp / "metric_cache").exists()
+    capsys.readouterr()
+    v1_folder = Path(cfg.exp_root) / "metric_cache" / "navtest"  # the v1.1 caches cv_run built
+    for metric, folder, held in (("epdms", v1_folder, "pdms"), ("pdms", exp / "metric_cache_v2" / "navtest", "epdms")):
+        code = cli_main(base + ["--metric", metric, "--cache-dir", str(folder), "--out", str(tmp_path / metric)])
+        err = capsys.readouterr().err.strip()
+        assert code == 1 and len(err.splitlines()) == 1 and f"holds {held} caches" in err, err
