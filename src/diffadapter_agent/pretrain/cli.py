@@ -30,6 +30,7 @@ from typing import Optional, Sequence
 from transformers import Qwen3VLForConditionalGeneration
 
 from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+from navsim_bridge.synth.scenario import SIGNAL_RULES
 
 from ..model.backbone.processor import load_processor
 from .data import read_records, scene_records, write_records
@@ -38,19 +39,20 @@ from .trainer import PretrainConfig, answer_accuracy, pretrain
 WORLD_SEED = 1000
 WORLD_SCENES = 2000
 WORLD_FRAMES_PER_LOG = 20
+WORLD_SIGNALS = "fixed-time"  # the shipped mini-VLM's world predates the "clearance" signal rule
 
 
-def pretrain_world_config(seed: int, scenes: int, workers: int = 1, only_logs=None):
+def pretrain_world_config(seed: int, scenes: int, workers: int = 1, only_logs=None, signals: str = WORLD_SIGNALS):
     """The pretraining world's `WorldConfig` (640x360 CAM_F0, short logs); `only_logs` writes a subset of it."""
     return WorldConfig(n_scenes=scenes, seed=seed, frames_per_log=WORLD_FRAMES_PER_LOG,
-                       frames=FrameOptions(640, 360), workers=workers,
+                       frames=FrameOptions(640, 360), workers=workers, signals=signals,
                        only_logs=None if only_logs is None else tuple(only_logs))
 
 
-def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1) -> None:
+def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1, signals: str = WORLD_SIGNALS) -> None:
     if (root / "world.json").exists():
         return
-    write_world(root, pretrain_world_config(seed, scenes, workers))
+    write_world(root, pretrain_world_config(seed, scenes, workers, signals=signals))
 
 
 def build_records(data_root: Path, splits: Sequence[str], path: Path) -> list:
@@ -96,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "OUT/world from --world-seed)")
     p.add_argument("--world-seed", type=int, default=WORLD_SEED, help="seed of the pretraining world (default: %(default)s)")
     p.add_argument("--world-scenes", type=int, default=WORLD_SCENES, help="scenes of the pretraining world (default: %(default)s)")
+    p.add_argument("--world-signals", choices=SIGNAL_RULES, default=WORLD_SIGNALS,
+                   help="signal rule of the pretraining world (default: %(default)s, the shipped run's)")
     p.add_argument("--workers", type=int, default=1, help="processes writing the world (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")
@@ -120,14 +124,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             raise ValueError("--world-seed 0 is the demo world's seed: pretraining must not see its navtest")
         root = Path(args.world) if args.world else out / "world"
         if args.world is None:
-            print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes)", flush=True)
-            write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers)
+            print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes, "
+                  f"{args.world_signals} signals)", flush=True)
+            write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers, args.world_signals)
         records = build_records(root, ("navtrain",), out / "qa-navtrain.jsonl")
         print(f"== {len(records)} QA records ({out / 'qa-navtrain.jsonl'})", flush=True)
         model_dir = out / "train" / "model"
         if not args.eval_only:
             world = None if args.world else {"seed": args.world_seed, "scenes": args.world_scenes,
-                                             "frames_per_log": WORLD_FRAMES_PER_LOG}
+                                             "frames_per_log": WORLD_FRAMES_PER_LOG, "signals": args.world_signals}
             model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None,
                                  meta={"world": world})
             checksum = directory_checksum(model_dir)

@@ -16,15 +16,27 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
-from shapely.geometry import Point
+import shapely
+from shapely.geometry import LineString, Point
 
 from .layouts import LANE_WIDTH, Layout
 from .paths import RoutePath
 from .traffic import (
-    EGO_REAR_TO_FRONT, EGO_SIZE, Actor, DriverParams, LightSchedule, actor_corners, boxes_overlap, simulate, stop_positions,
+    EGO_REAR_TO_FRONT, EGO_SIZE, Actor, DriverParams, LightSchedule, actor_corners, boxes_overlap, clearance_hold, simulate,
+    stop_positions,
 )
 
-__all__ = ["LogPlan", "plan_log", "token_hex"]
+__all__ = ["LogPlan", "plan_log", "token_hex", "SIGNAL_RULES", "EGO_START_SHARES"]
+
+#: signal rules of ``WorldConfig.signals``: "clearance" (the default) holds a red onset until no vehicle of the
+#: group is in its connectors and makes some egos stop at a red light; "fixed-time" is the first worlds' rule
+#: (the fixed cycle alone; the ego may still be in its connector when it turns red), kept to reproduce them
+SIGNAL_RULES = ("clearance", "fixed-time")
+# shares of junction logs whose ego meets a red light and stops at the line / starts waiting first in line at
+# it (queue release); the other egos arrive near the start of their green
+EGO_START_SHARES = {"clearance": (0.3, 0.2), "fixed-time": (0.0, 0.3)}
+ZONE_MARGIN = 0.5       # m, connector polygons grown by this much for the clearance rule
+MAX_HOLDS = 40          # holds per log at most (a safeguard; worlds need a few)
 
 _VEHICLE_COLORS = [(200, 30, 30), (30, 60, 170), (230, 230, 230), (25, 25, 25), (120, 120, 125), (200, 160, 30),
                    (30, 130, 60), (150, 70, 20), (90, 20, 110), (60, 160, 190)]
@@ -50,6 +62,7 @@ class LogPlan:
     lights: LightSchedule | None
     route_roadblocks: list[int]     # the ego's route, in driving order
     ego_lanes: list[int]
+    red_stop: bool = False          # the ego meets a red light and stops at its stop line
 
 
 class _Pop:
@@ -187,7 +200,7 @@ def _parked(pop: _Pop, layout: Layout, rng: np.random.Generator) -> None:
             pop.add(kind="generic_object", pose=np.array([c[0], c[1], float(rng.uniform(-np.pi, np.pi))]))
 
 
-def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, duration: float):
+def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, duration: float, signals: str):
     app = layout.approaches[int(rng.integers(len(layout.approaches)))]
     options = [(lin, c, lout, turn) for lin in app.in_lanes for (c, lout, turn) in layout.successors.get(lin, [])]
     turns = sorted({o[3] for o in options})
@@ -199,7 +212,15 @@ def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, 
     stops = stop_positions(path, layout.light_group)
     stop_s = min(stops)
     cruise = layout.speed_limit * float(rng.uniform(0.8, 1.0))
-    if rng.random() < 0.3:  # waiting first in line at the stop line (queue release at green)
+    red_share, queue_share = EGO_START_SHARES[signals]
+    start = rng.random()
+    red_stop = start < red_share
+    if red_stop:
+        # meets a red light: 5-9 s from the stop line at its initial speed (room to stop at about 1.5 m/s²);
+        # its lane is clear up to the line (no leads, no queue, no cut-in), so it stops at the line itself
+        v0 = cruise * float(rng.uniform(0.7, 1.0))
+        s_ego = max(5.0, stop_s - max(v0 * float(rng.uniform(5.0, 9.0)), v0 ** 2 / 3.0 + 10.0))
+    elif start < red_share + queue_share:  # waiting first in line at the stop line (queue release at green)
         v0 = 0.0
         s_ego = stop_s - EGO_REAR_TO_FRONT - float(rng.uniform(0.8, 2.0))
     else:  # arriving: at the stop line within 0.3-5 s at the initial speed, so the turn is in the log
@@ -208,8 +229,9 @@ def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, 
         s_ego = max(5.0, stop_s - max(v0 * float(rng.uniform(0.3, 0.25 * duration)), v0 ** 2 / 3.0 + 5.0))
     ego = pop.add(kind="vehicle", size=EGO_SIZE, path=path, s0=s_ego, v0=v0, cruise=cruise, is_ego=True,
                   params=_EGO_PARAMS, lights=stops, color=(0, 0, 0))
-    _leads(pop, rng, path, s_ego, v0, cruise, duration, lights=stops)
-    if v0 > 0.0 and rng.random() < 0.8:  # a short queue waiting at the ego's stop line
+    if not red_stop:
+        _leads(pop, rng, path, s_ego, v0, cruise, duration, lights=stops)
+    if v0 > 0.0 and not red_stop and rng.random() < 0.8:  # a short queue waiting at the ego's stop line
         for q in range(int(rng.integers(1, 4))):
             s_q = stop_s - 3.0 - q * 7.5
             if s_q > s_ego + 8.0 + 1.8 * v0:  # room to stop at ~2.5 m/s²
@@ -222,8 +244,8 @@ def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, 
                 p = layout.lane_path([lane, succ[0], succ[1]])
                 st = stop_positions(p, layout.light_group)
                 s = float(min(st)) - float(rng.uniform(3.0, 90.0))
-                if other is app and lane == lin and s_ego - 8.0 < s < s_ego + 40.0:
-                    continue  # the ego's own lane is handled by the leads
+                if other is app and lane == lin and s_ego - 8.0 < s and (red_stop or s < s_ego + 40.0):
+                    continue  # the ego's own lane is handled by the leads (and clear ahead of a red stop)
                 pop.add(path=p, s0=max(1.0, s), v0=float(rng.uniform(0, cruise)), cruise=cruise, lights=st)
         for lane in other.out_lanes:
             if rng.random() < 0.6:
@@ -231,7 +253,7 @@ def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, 
                 pop.add(path=p, s0=float(rng.uniform(0.0, 60.0)), v0=cruise * 0.8, cruise=cruise)
     # the adjacent in-lane of the ego's approach may hold a car that cuts in
     adj = [l for l in app.in_lanes if l != lin]
-    if adj and rng.random() < 0.4:
+    if adj and not red_stop and rng.random() < 0.4:
         side = LANE_WIDTH if app.in_lanes.index(adj[0]) < app.in_lanes.index(lin) else -LANE_WIDTH
         t_cut = float(rng.uniform(0.5, 4.0))
         pop.add(path=path, s0=s_ego + float(rng.uniform(8, 25)), v0=v0, cruise=cruise, lights=stops,
@@ -246,19 +268,24 @@ def _populate_intersection(layout: Layout, pop: _Pop, rng: np.random.Generator, 
             p = layout.lane_path([other_lane[0]])
             _static_row(pop, p, float(rng.uniform(40, 90)), 0.0, rng)
     _parked(pop, layout, rng)
-    return ego, [app.in_roadblock, layout.builder.lanes[cid].roadblock_id, [a for a in layout.approaches
-                                                                             if lout in a.out_lanes][0].out_roadblock], [lin, cid, lout]
+    route = [app.in_roadblock, layout.builder.lanes[cid].roadblock_id,
+             [a for a in layout.approaches if lout in a.out_lanes][0].out_roadblock]
+    return ego, route, [lin, cid, lout], red_stop
 
 
-def _signal_plan(layout: Layout, ego: Actor, rng: np.random.Generator) -> LightSchedule:
+def _signal_plan(layout: Layout, ego: Actor, rng: np.random.Generator, red_stop: bool = False) -> LightSchedule:
     """Fixed-time signals whose cycle is shifted so that the ego's phase turns green between 5 s before
     and 3 s after the ego would reach its stop line at its initial speed (short waits, so the ego crosses
-    the junction within the log), or 0.5-5 s into the log when the ego starts waiting at the line."""
+    the junction within the log), or 0.5-5 s into the log when the ego starts waiting at the line. An ego
+    that meets a red light (``red_stop``) gets green 0-4 s after twice that arrival time: it slows down,
+    stops at the line and waits."""
     groups = tuple(sorted({a.arm for a in layout.approaches}))
     plan = LightSchedule(groups, offset=0.0)
     stop_s, group = min(ego.lights.items())
     if ego.v0 <= 0.0:
         t_green = float(rng.uniform(0.5, 5.0))
+    elif red_stop:
+        t_green = 2.0 * (stop_s - ego.s0 - ego.front) / ego.v0 + float(rng.uniform(0.0, 4.0))
     else:
         arrival = (stop_s - ego.s0 - ego.front) / max(ego.v0, 1.0)
         t_green = arrival + float(rng.uniform(-5.0, 3.0))
@@ -267,23 +294,48 @@ def _signal_plan(layout: Layout, ego: Actor, rng: np.random.Generator) -> LightS
     return LightSchedule(groups, offset=offset)
 
 
-def plan_log(layout: Layout, rng: np.random.Generator, key: str, duration: float) -> LogPlan:
-    """Populate, simulate (10 Hz) and clean one log of ``duration`` seconds."""
+def plan_log(layout: Layout, rng: np.random.Generator, key: str, duration: float,
+             signals: str = "clearance") -> LogPlan:
+    """Populate, simulate (10 Hz) and clean one log of ``duration`` seconds under the signal rule ``signals``
+    (one of :data:`SIGNAL_RULES`)."""
+    if signals not in SIGNAL_RULES:
+        raise ValueError(f"signals must be one of {list(SIGNAL_RULES)}, got {signals!r}")
     pop = _Pop(rng, key)
     if layout.kind == "corridor":
         ego, route, lanes = _populate_corridor(layout, pop, rng, duration)
-        lights = None
+        lights, red_stop = None, False
     else:
-        ego, route, lanes = _populate_intersection(layout, pop, rng, duration)
-        lights = _signal_plan(layout, ego, rng)
-    actors = pop.actors
-    while True:  # each pass removes at least one actor, so this ends (at the latest with the ego alone)
+        ego, route, lanes, red_stop = _populate_intersection(layout, pop, rng, duration, signals)
+        lights = _signal_plan(layout, ego, rng, red_stop)
+    clearance = signals == "clearance" and lights is not None
+    zones = _signal_zones(layout) if clearance else {}
+    actors, base = pop.actors, lights
+    # each pass adds a hold (at most MAX_HOLDS) or removes at least one actor, so this ends
+    while True:
         states = simulate(actors, duration, lights)
+        if clearance:
+            held, drop = clearance_hold(actors, states, lights, zones)
+            if held is not None and len(held.holds) <= MAX_HOLDS:
+                lights = held
+                continue
+            if drop is not None:
+                actors, lights = [a for i, a in enumerate(actors) if i != drop], base
+                continue
         bad = _conflicts(actors, states)
         if not bad:
             break
-        actors = [a for i, a in enumerate(actors) if i not in bad]
-    return LogPlan(layout, actors, states, lights, route, lanes)
+        actors, lights = [a for i, a in enumerate(actors) if i not in bad], base
+    return LogPlan(layout, actors, states, lights, route, lanes, red_stop)
+
+
+def _signal_zones(layout: Layout) -> dict[int, shapely.Polygon]:
+    """Signal group -> the union of its lane connectors' polygons (as in the map), grown by ZONE_MARGIN."""
+    polys: dict[int, list] = {}
+    for cid, group in layout.light_group.items():
+        lane = layout.builder.lanes[cid]
+        polys.setdefault(group, []).append(LineString(lane.baseline).buffer(lane.width / 2.0, cap_style="flat",
+                                                                            quad_segs=4))
+    return {g: shapely.union_all(p).buffer(ZONE_MARGIN) for g, p in polys.items()}
 
 
 def _conflicts(actors: list[Actor], states: np.ndarray) -> set[int]:

@@ -16,13 +16,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import shapely
 
 from pdms.config import PACIFICA
 
 from .layouts import STOP_LINE_OFFSET
 from .paths import RoutePath
 
-__all__ = ["DriverParams", "Actor", "LightSchedule", "simulate", "EGO_SIZE", "EGO_REAR_TO_CENTER",
+__all__ = ["DriverParams", "Actor", "LightSchedule", "clearance_hold", "simulate", "EGO_SIZE", "EGO_REAR_TO_CENTER",
            "EGO_REAR_TO_FRONT", "boxes_overlap"]
 
 DT = 0.1                  # s, simulation step
@@ -84,6 +85,8 @@ class LightSchedule:
     """Fixed-time signal: groups get green one after another (exclusive phases).
 
     Each group: ``green`` s green, ``yellow`` s yellow, ``all_red`` s all red; ``offset`` shifts the cycle.
+    ``holds`` (the ``"clearance"`` rule, :func:`clearance_hold`) defer red onsets: over ``[start, end)`` (log time,
+    s) ``group`` stays yellow and every other group red, and the cycle resumes where it stopped at ``end``.
     """
 
     groups: tuple[int, ...]
@@ -91,12 +94,21 @@ class LightSchedule:
     green: float = 6.0       # s
     yellow: float = 2.0      # s
     all_red: float = 1.0     # s
+    holds: tuple[tuple[int, float, float], ...] = ()  # (group, start s, end s), sorted, disjoint
+
+    def phase_time(self, group: int, t: float) -> float:
+        """Seconds since ``group``'s green began, in its cycle (the clock stands still during holds)."""
+        t = t - sum(min(t, end) - start for _, start, end in self.holds if t > start)
+        period = self.green + self.yellow + self.all_red
+        return (t + self.offset - self.groups.index(group) * period) % (period * len(self.groups))
 
     def state(self, group: int, t: float) -> str:
         if group not in self.groups:
             return "green"
-        period = self.green + self.yellow + self.all_red
-        tau = (t + self.offset - self.groups.index(group) * period) % (period * len(self.groups))
+        for held, start, end in self.holds:
+            if start <= t < end:
+                return "yellow" if held == group else "red"
+        tau = self.phase_time(group, t)
         return "green" if tau < self.green else "yellow" if tau < self.green + self.yellow else "red"
 
     def is_red(self, group: int, t: float) -> bool:
@@ -269,6 +281,55 @@ def _light_gap(a: Actor, s: float, v: float, t: float, lights: LightSchedule | N
         needed = v * v / (2.0 * max(dist, 0.05))
         return max(dist, 0.0) if needed <= limit or v < 0.5 else np.inf
     return np.inf
+
+
+MAX_BACKGROUND_HOLD = 6.0  # s, longest red deferral a vehicle other than the ego may cause (else it is removed)
+
+
+def clearance_hold(actors: list[Actor], states: np.ndarray, lights: LightSchedule,
+                   zones: dict[int, object]) -> tuple[LightSchedule | None, int | None]:
+    """The ``"clearance"`` signal rule: no vehicle is in a connector of its own signal group while that group is red.
+
+    ``zones``: group -> shapely polygon of its lane connectors (grown by a margin). A vehicle on a signalised
+    path (``lights``) occupies its group's zone at a 10 Hz step when its box intersects it. At the earliest step
+    where an occupying vehicle's group is red, the red onset of that interval is held (:class:`LightSchedule`
+    ``holds``: the group stays yellow, the others red) until no vehicle of the group occupies the zone any more.
+    Returns ``(schedule with that hold, None)``; or ``(None, i)`` when vehicle ``i`` (never the ego) would need
+    a hold that starts before the log or lasts more than ``MAX_BACKGROUND_HOLD`` (it is removed instead);
+    or ``(None, None)`` when no vehicle is in a red connector of its group.
+    """
+    rows = [i for i, a in enumerate(actors) if a.lights and a.path is not None and not a.walker]
+    if not rows:
+        return None, None
+    group = np.array([next(iter(actors[i].lights.values())) for i in rows])
+    corners = actor_corners([actors[i] for i in rows], states[rows])  # (n, steps, 4, 2)
+    boxes = shapely.polygons(np.concatenate([corners, corners[:, :, :1]], axis=2))
+    occupied = np.zeros(boxes.shape, dtype=bool)  # (n, steps)
+    for g in np.unique(group):
+        occupied[group == g] = shapely.intersects(boxes[group == g], zones[int(g)])
+    occupied &= states[rows, :, 5] > 0
+    steps = states.shape[1]
+    times = np.arange(steps) * DT
+    red = {int(g): np.array([lights.is_red(int(g), t) for t in times]) for g in np.unique(group)}
+    violation = occupied & np.stack([red[int(g)] for g in group])
+    if not violation.any():
+        return None, None
+    k = int(np.flatnonzero(violation.any(axis=0))[0])
+    i = int(np.flatnonzero(violation[:, k])[0])
+    g = int(group[i])
+    k0 = k
+    while k0 > 0 and red[g][k0 - 1]:
+        k0 -= 1
+    start = times[k0] - (lights.phase_time(g, times[k0]) - lights.green - lights.yellow)
+    same = occupied[group == g]
+    clear = [j for j in range(k, steps) if not same[:, j].any()]
+    end = times[clear[0]] if clear else times[-1] + DT
+    overlaps = [e for _, s, e in lights.holds if s < end and start < e]
+    if not actors[rows[i]].is_ego and (start < 0.0 or end - start > MAX_BACKGROUND_HOLD or overlaps):
+        return None, rows[i]
+    start = max([start, *overlaps])  # the ego's hold never overlaps another (not seen in practice)
+    holds = tuple(sorted(lights.holds + ((g, float(start), float(end)),), key=lambda h: h[1]))
+    return LightSchedule(lights.groups, lights.offset, lights.green, lights.yellow, lights.all_red, holds), None
 
 
 def stop_positions(path: RoutePath, light_group: dict[int, int]) -> dict[float, int]:

@@ -30,7 +30,7 @@ from ..maps.schema import CITIES, NUPLAN_MAP_VERSION
 from ..maps.writer import write_maps_root
 from .frames import CAMERA_NAMES, FrameOptions, build_log_frames
 from .layouts import build_corridor, build_intersection
-from .scenario import plan_log
+from .scenario import SIGNAL_RULES, plan_log
 from .splits import SCENE_FRAMES, write_split
 
 __all__ = ["WorldConfig", "write_world", "add_synth_arguments", "run_synth", "cli_synth", "SIZES"]
@@ -50,6 +50,9 @@ class WorldConfig:
     frames: FrameOptions = field(default_factory=FrameOptions)
     render: bool = True                 # write camera JPEGs
     intersection_share: float = 0.4     # share of logs on signalised junctions (else corridors)
+    # signal rule (navsim_bridge.synth.scenario.SIGNAL_RULES): "clearance" holds a red onset until the group's
+    # connectors are clear and makes some egos stop at a red light; "fixed-time" reproduces the first worlds
+    signals: str = "clearance"
     workers: int = 1                    # processes writing logs (forked; the result does not depend on it)
     # write only these log indices (every log is still planned, so each written log, its split and the maps
     # are those of the whole world); None: all
@@ -95,7 +98,7 @@ def _run_job(job_index: int, out: Path, config: WorldConfig, n_frames: int) -> t
     """Simulate, render and pickle one log; returns its manifest entry and the frame fields splits need."""
     job = _JOBS[job_index]
     duration = (n_frames - 1) * 0.5
-    plan = plan_log(job.layout, job.rng, job.log_name, duration)
+    plan = plan_log(job.layout, job.rng, job.log_name, duration, config.signals)
     folder = _SPLIT_FOLDERS[job.split]
     sensor_dir = out / "sensor_blobs" / folder if config.render else None
     frames = build_log_frames(plan, job.log_name, job.city, n_frames, sensor_dir, config.frames, config.seed,
@@ -110,6 +113,8 @@ def _run_job(job_index: int, out: Path, config: WorldConfig, n_frames: int) -> t
     entry = {"log_name": job.log_name, "split": job.split, "data_split": folder, "map_location": job.city,
              "layout": job.layout.kind, "frames": n_frames, "actors": dict(sorted(kinds.items())),
              "ego_distance_m": round(float(np.linalg.norm(np.diff(plan.states[0, :, :2], axis=0), axis=1).sum()), 3)}
+    if plan.lights is not None:
+        entry["red_stop"] = plan.red_stop
     light = [{k: f[k] for k in ("token", "log_name", "roadblock_ids")} for f in frames]
     return entry, light
 
@@ -124,6 +129,8 @@ def write_world(out: str | Path, config: WorldConfig = WorldConfig(), overwrite:
     """
     global _JOBS
     out = Path(out)
+    if config.signals not in SIGNAL_RULES:
+        raise ValueError(f"signals must be one of {list(SIGNAL_RULES)}, got {config.signals!r}")
     _prepare(out, overwrite)
     n_logs, n_frames = config.log_plan()
     rng = np.random.default_rng(config.seed)
@@ -191,6 +198,9 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--cameras", default="CAM_F0", help="comma-separated cameras to render")
     parser.add_argument("--no-images", action="store_true", help="write no JPEGs (logs and maps only)")
     parser.add_argument("--test-fraction", type=float, default=0.25)
+    parser.add_argument("--signals", choices=SIGNAL_RULES, default=WorldConfig.signals,
+                        help="signal rule: clearance (no vehicle in a connector while it is red; some egos stop "
+                        "at a red light) or fixed-time (the first worlds' rule) (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (logs are independent)")
     parser.add_argument("--overwrite", action="store_true", help="replace a world already in --out")
     return parser
@@ -214,6 +224,7 @@ def _config_from_args(args: argparse.Namespace) -> WorldConfig:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     return WorldConfig(n_scenes=scenes, seed=args.seed, frames_per_log=args.frames_per_log,
                        test_fraction=args.test_fraction, render=not args.no_images, workers=args.workers,
+                       signals=args.signals,
                        frames=FrameOptions(image_width=w, image_height=h, render_cameras=cams))
 
 
