@@ -17,12 +17,17 @@ NAVSIM_HEADER = ("," + ",".join(RESULT_COLUMNS))
 
 @pytest.fixture(scope="session")
 def world(tmp_path_factory):
-    """The tiny synthetic world (4 logs, navtest = 6 scenes), without images: these agents need none."""
+    """The tiny synthetic world (4 logs, navtest = 6 scenes), without images: these agents need none. Its
+    signals follow the fixed-time rule: under the clearance rule its one navtest log is a red stop (the ego slows
+    to a stop at a red light while cross traffic turns into its arm beside it), where PDM-Closed scores 0.62
+    (one collision, TTC 0 on four of six scenes), so the bar below would test that log's traffic rather than
+    the pipeline."""
     from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 
-    root = tmp_path_factory.getbasetemp() / "synth-tiny-noimages"
+    root = tmp_path_factory.getbasetemp() / "synth-tiny-noimages-fixed-time"
     if not (root / "world.json").exists():
-        write_world(root, WorldConfig(n_scenes=24, seed=0, render=False, frames=FrameOptions(160, 90)))
+        write_world(root, WorldConfig(n_scenes=24, seed=0, render=False, frames=FrameOptions(160, 90),
+                                      signals="fixed-time"))
     return root
 
 

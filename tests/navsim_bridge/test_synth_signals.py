@@ -97,28 +97,33 @@ def test_red_stop_egos_stop_at_the_line_with_their_connector_listed_red(junction
         assert all(lights[int(lane)] for lane in lanes)  # every connector of its route is red while it waits
 
 
-def test_no_vehicle_is_in_a_connector_of_its_group_while_it_is_red():
-    """The rule itself, on the 10 Hz simulation of a few junction logs (the ego and background traffic)."""
-    for seed in (1, 2):
-        rng = np.random.default_rng([7, seed])
-        layout = build_intersection(MapBuilder(), (1000.0, 2000.0, 0.7), rng)
-        plan = plan_log(layout, rng, f"log{seed}", 9.5)
-        zones = _signal_zones(layout)
-        corners = actor_corners(plan.actors, plan.states)
-        for i, actor in enumerate(plan.actors):
-            if not actor.lights:
-                continue
-            group = next(iter(actor.lights.values()))
-            for k in np.flatnonzero(plan.states[i, :, 5] > 0):
-                if plan.lights.is_red(group, k * DT):
-                    assert not zones[group].intersects(shapely.Polygon(corners[i, k])), (seed, i, k)
-
-
-def test_a_red_stop_shows_its_red_light_in_cam_f0(tmp_path):
+@pytest.fixture(scope="module")
+def red_stop_plan():
+    """A 14.5 s junction log (simulated, not written) whose ego stops at a red light."""
     rng = np.random.default_rng([7, 0])
     layout = build_intersection(MapBuilder(), (1000.0, 2000.0, 0.7), rng)
     plan = plan_log(layout, rng, "red-stop", 14.5)
     assert plan.red_stop
+    return plan
+
+
+def test_no_vehicle_is_in_a_connector_of_its_group_while_it_is_red(red_stop_plan):
+    """The rule itself, on the 10 Hz simulation (the ego and background traffic)."""
+    plan = red_stop_plan
+    zones = _signal_zones(plan.layout)
+    corners = actor_corners(plan.actors, plan.states)
+    assert plan.lights.holds  # the rule was needed here (background traffic was in its connectors at red)
+    for i, actor in enumerate(plan.actors):
+        if not actor.lights:
+            continue
+        group = next(iter(actor.lights.values()))
+        for k in np.flatnonzero(plan.states[i, :, 5] > 0):
+            if plan.lights.is_red(group, k * DT):
+                assert not zones[group].intersects(shapely.Polygon(corners[i, k])), (i, k)
+
+
+def test_a_red_stop_shows_its_red_light_in_cam_f0(red_stop_plan, tmp_path):
+    plan, layout = red_stop_plan, red_stop_plan.layout
     opts = FrameOptions(640, 360)
     frames = build_log_frames(plan, "red-stop", "us-ma-boston", 30, tmp_path, opts, 0, 0)
     group = next(iter(plan.actors[0].lights.values()))

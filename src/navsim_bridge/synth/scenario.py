@@ -8,7 +8,9 @@ static objects (cones, barriers, generic objects).
 
 After simulating, any actor whose box ever comes within 0.3 m of the ego's box (10 Hz), or overlaps an
 earlier actor at a logged frame, is removed and the traffic is simulated again, so the logged ego
-never collides: the result is a log a careful human could have driven.
+never collides: the result is a log a careful human could have driven. Under the default "clearance" signal
+rule, red onsets are also held until no vehicle of the group is in its connectors (``clearance_hold``), and
+30 % of junction egos meet a red light and stop at the line (docs/synthetic-world.md, "Signals").
 """
 from __future__ import annotations
 

@@ -324,7 +324,7 @@ def clearance_hold(actors: list[Actor], states: np.ndarray, lights: LightSchedul
     same = occupied[group == g]
     clear = [j for j in range(k, steps) if not same[:, j].any()]
     end = times[clear[0]] if clear else times[-1] + DT
-    overlaps = [e for _, s, e in lights.holds if s < end and start < e]
+    overlaps = [e for _, s, e in lights.holds if s < end and start < e - 1e-6]  # (adjacent holds do not overlap)
     if not actors[rows[i]].is_ego and (start < 0.0 or end - start > MAX_BACKGROUND_HOLD or overlaps):
         return None, rows[i]
     start = max([start, *overlaps])  # the ego's hold never overlaps another (not seen in practice)
