@@ -13,7 +13,7 @@ State arrays are ``(n_actors, n_steps, 7)``: x, y, heading (box centre; the ego:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -287,7 +287,7 @@ MAX_BACKGROUND_HOLD = 6.0  # s, longest red deferral a vehicle other than the eg
 
 
 def clearance_hold(actors: list[Actor], states: np.ndarray, lights: LightSchedule,
-                   zones: dict[int, object]) -> tuple[LightSchedule | None, int | None]:
+                   zones: dict[int, shapely.Geometry]) -> tuple[LightSchedule | None, int | None]:
     """The ``"clearance"`` signal rule: no vehicle is in a connector of its own signal group while that group is red.
 
     ``zones``: group -> shapely polygon of its lane connectors (grown by a margin). A vehicle on a signalised
@@ -327,9 +327,9 @@ def clearance_hold(actors: list[Actor], states: np.ndarray, lights: LightSchedul
     overlaps = [e for _, s, e in lights.holds if s < end and start < e - 1e-6]  # (adjacent holds do not overlap)
     if not actors[rows[i]].is_ego and (start < 0.0 or end - start > MAX_BACKGROUND_HOLD or overlaps):
         return None, rows[i]
-    start = max([start, *overlaps])  # the ego's hold never overlaps another (not seen in practice)
+    start = max([start, *overlaps])  # an ego's hold begins after any hold it would overlap
     holds = tuple(sorted(lights.holds + ((g, float(start), float(end)),), key=lambda h: h[1]))
-    return LightSchedule(lights.groups, lights.offset, lights.green, lights.yellow, lights.all_red, holds), None
+    return replace(lights, holds=holds), None
 
 
 def stop_positions(path: RoutePath, light_group: dict[int, int]) -> dict[float, int]:
