@@ -1,0 +1,33 @@
+name: navtest
+data_split: test
+num_history_frames: 4
+num_future_frames: 10
+frame_interval: 1
+has_route: true
+max_scenes: null
+log_names:
+- synth-0078-00010-intersection
+- synth-0078-00015-intersection
+tokens:
+- 9f3a2220a574c189
+- 582ee7cc4ebba4c3
+- 1ad3bd59621a8d3e
+- 5009b4a34e02c185
+- 570b1434b81916ad
+- 69ab9d45f5940bbd
+- 62cc5a2ad4bd0edc
+- 7004076b691cd8ad
+- 62559f119046a702
+- 0a738900657b9c36
+- c8a1aeb78213c201
+- 31a1eb4bf0bdc6b4
+- d1726eba494d4fcb
+- 66251f37e890c43c
+- 2b709e287f876876
+- 27f65347b8fac7bf
+- a816822e48d763a2
+- d4c57a076e3f032c
+- 763f8be0fc8db2aa
+- 2e985167e90fbeb9
+- 0fb237c0fd91a35f
+- d3ac1a2f2ef8f752
