@@ -30,11 +30,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from pdms.config import PDMSConfig
+from pdms import epdms_cli
+from pdms.config import EPDMSConfig, PDMSConfig
 from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, read_results_csv,
-                         read_trajectories)
+                         read_trajectories, write_results_csv)
 from pdms.parallel import ScoreItem, ScoringAborted, iter_scores, resolve_workers
-from pdms.results import PDMS, invalid_row, mean_metrics
+from pdms.results import EPDMS, PDMS, invalid_row, mean_metrics
+from pdms.scenario import ScenarioError
 from pdms.resume import (IncrementalResults, ResumeError, check_resume, fingerprint, run_record_path,
                          write_fingerprint)
 
@@ -291,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
                         help="pdms: NAVSIM v1.1 PDM score (default); epdms: NAVSIM v2.2 extended score with "
                              "NAVSIM v2's one-stage CSV (needs v2 scenes: a v2.2 metric cache or format_version 2 "
-                             "files; scored in one process, written at the end, no resume)")
+                             "files; the tokens of one log are scored together, for extended comfort)")
     parser.add_argument("--trajectories", "-t", metavar="FILE.csv",
                         help="trajectory CSV (long or wide form, see below); without it, the candidate stored "
                              "in each scenario is scored")
@@ -301,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", "-j", type=int, default=1, metavar="N",
                         help="worker processes (default: %(default)s = score in this process; 0 = one per CPU)")
     parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
-                        help="scenes per task sent to a worker (default: chosen from the scene count)")
+                        help="scenes per task sent to a worker (default: chosen from the scene count; with "
+                             "--metric epdms a task is always one log)")
     resume = parser.add_mutually_exclusive_group()
     resume.add_argument("--resume", dest="resume", action="store_true", default=None,
                         help="keep the rows already in OUT and score only the missing tokens, even if OUT's "
@@ -348,10 +351,8 @@ def check_paths(args: argparse.Namespace, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.metric == "epdms":
-        from pdms.epdms_cli import run_epdms
-
-        return run_epdms(args)
+    epdms = args.metric == "epdms"
+    table = EPDMS if epdms else PDMS
     out = Path(args.out)
     report = problems_path(out)
     if args.workers < 0:
@@ -364,20 +365,26 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--flush-every must be a finite number of seconds >= 0, got {args.flush_every}")
     if args.show_problems < 0:
         raise CLIError(f"--show-problems must be >= 0, got {args.show_problems}")
-    config = build_config(args)
+    config = (build_config(args, EPDMSConfig) or EPDMSConfig()) if epdms else build_config(args)
     trajectories = read_trajectories(args.trajectories) if args.trajectories else None
     scenes = load_scenes(args.scenes, load_loader(args.loader))
     plan = plan_run(scenes, trajectories)
-    v2 = [token for token, scenario in scenes if getattr(getattr(scenario, "scene", scenario), "v2", None) is not None]
-    if v2:
-        raise CLIError(f"{len(v2)} scene(s) are NAVSIM v2 scenes (e.g. {v2[0]}, a v2.2 metric cache or "
-                       "format_version 2): score them with --metric epdms")
+    if epdms:
+        refused = epdms_cli.check_v2(plan.items)
+        if refused:
+            raise CLIError(refused)
+    else:
+        v2 = [token for token, scenario in scenes
+              if getattr(getattr(scenario, "scene", scenario), "v2", None) is not None]
+        if v2:
+            raise CLIError(f"{len(v2)} scene(s) are NAVSIM v2 scenes (e.g. {v2[0]}, a v2.2 metric cache or "
+                           "format_version 2): score them with --metric epdms")
 
     stamp = fingerprint(args.scenes, plan.order, args.trajectories, config, args.loader)
     existing = []
     if check_resume(out, stamp, args.resume):
         try:
-            existing = read_results_csv(out)
+            existing = read_results_csv(out, table)
         except TrajectoryCSVError as exc:
             raise CLIError(f"cannot resume: {exc}; repair or remove it, or pass --no-resume to score all again"
                            ) from None
@@ -386,30 +393,43 @@ def run(args: argparse.Namespace) -> int:
     done = {row["token"] for row in existing}
     old_problems = [p for p in read_problems(report) if p.kind == "scoring_error" and p.token in done]
     problems = list(dict.fromkeys(old_problems + plan.problems))
-    items = [item for item in plan.items if not done.intersection(item.tokens())]
+    if epdms:  # whole logs (EC pairs tokens of one log), one chunk each; finished tokens' rows are kept
+        items, bounds = epdms_cli.log_chunks(plan.items, done)
+        scoring = dict(chunk_fn=epdms_cli.score_epdms_chunk, bounds=bounds)
+    else:
+        items = [item for item in plan.items if not done.intersection(item.tokens())]
+        scoring = dict(chunk_size=args.chunk_size)
     rank = {token: i for i, token in enumerate(plan.order)}
 
     def write_report() -> None:
         ordered = sorted(problems, key=lambda p: rank.get(p.token, len(rank)))  # scene order, stable
         write_problems(report, ordered)
 
-    results = IncrementalResults(out, plan.order, existing, args.flush_every, on_flush=write_report)
-    results.add([row for row in plan.invalid_rows if row["token"] not in done])
+    results = IncrementalResults(out, plan.order, existing, args.flush_every, on_flush=write_report,
+                                 write=epdms_cli.write_epdms_csv if epdms else write_results_csv)
+    results.add([invalid_row(row["token"], table) for row in plan.invalid_rows if row["token"] not in done])
     write_fingerprint(out, stamp)
 
     start = time.perf_counter()
     interrupted = False
+    scored_now = 0
     try:
-        for result in iter_scores(items, workers=workers, config=config, chunk_size=args.chunk_size,
-                                  progress=args.progress):
+        for result in iter_scores(items, workers=workers, config=config, progress=args.progress, **scoring):
+            rows = [row for row in result.rows if row["token"] not in done]
+            if not rows:  # a finished token of a log scored again for its successors' EC
+                continue
             if result.error is not None:
                 problems.append(Problem(result.token, "scoring_error", f"token {result.token}: {result.error}"))
-            results.add(result.rows)
+            results.add(rows)
+            scored_now += 1
     except KeyboardInterrupt:
         interrupted = True
     except ScoringAborted as exc:
         results.flush()
         raise CLIError(f"{exc}; the rows so far are in {out}, run again to resume") from exc
+    except ScenarioError as exc:  # EPDMS: a pairing NAVSIM refuses (the whole run stops, as for a bad scene)
+        results.flush()
+        raise CLIError(str(exc)) from exc
     results.flush()
     seconds = time.perf_counter() - start
     rows = results.rows()
@@ -419,7 +439,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"pdms-score: interrupted; {len(rows)} rows are in {out}, run the same command to resume",
               file=sys.stderr)
         return 130
-    print(format_summary(rows, problems, seconds, len(items), workers))
+    if epdms:
+        print(epdms_cli.format_summary(rows, seconds, scored_now, workers))
+    else:
+        print(format_summary(rows, problems, seconds, scored_now, workers))
     print(f"pdms-score: wrote {out}" + (f" and {report}" if problems else ""))
     return 1 if args.strict and (problems or not all(r["valid"] for r in rows)) else 0
 

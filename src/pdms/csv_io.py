@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from .config import CANDIDATE_SAMPLING
-from .results import PDMS
+from .results import METRICS, PDMS, ResultTable
 
 NUM_POSES = CANDIDATE_SAMPLING.num_poses  # poses per trajectory (0.5 s .. 4.0 s)
 LONG_COLUMNS = ("token", "step", "x", "y", "heading")
@@ -362,8 +362,10 @@ def write_results_csv(path: str | os.PathLike, rows: Sequence[Mapping]) -> None:
     atomic_write_text(Path(path), format_results_csv(rows))
 
 
-def read_results_csv(path: str | os.PathLike) -> list[dict]:
+def read_results_csv(path: str | os.PathLike, table: ResultTable = PDMS) -> list[dict]:
     """Read the per-token rows of a result CSV written by this module or by NAVSIM (average row dropped).
+
+    ``table``: which result CSV (:data:`pdms.results.PDMS`, v1.1, or :data:`pdms.results.EPDMS`, v2 one-stage).
 
     Raises TrajectoryCSVError if the file is not a result CSV or any row is damaged: a row with more or fewer
     fields than the header (e.g. torn mid-row), an empty token, ``valid`` other than True / False, a metric that
@@ -387,7 +389,8 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
     missing = [c for c in ("token", "valid") if c not in columns]
     if missing:
         raise TrajectoryCSVError(f"{path}: not a result CSV (missing column(s) {', '.join(missing)})")
-    metrics = [c for c in METRIC_COLUMNS if c in columns]
+    optional = {METRICS[k].column for k in table.optional}
+    metrics = [c for c in table.metric_columns if c in columns and c not in optional]
     rows, first_line = [], {}
     for line, record in records[1:]:
         where = f"{path} line {line}"
@@ -397,7 +400,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
         token = record[columns["token"]].strip()
         if not token:
             raise TrajectoryCSVError(f"{where}: token is empty")
-        if token == AVERAGE_TOKEN:
+        if token == table.average_token:
             continue
         if token in first_line:
             raise TrajectoryCSVError(f"{where}: token {token} appears twice (first on line {first_line[token]})")
@@ -406,7 +409,7 @@ def read_results_csv(path: str | os.PathLike) -> list[dict]:
         if valid not in ("True", "False"):
             raise TrajectoryCSVError(f"{where}: valid must be True or False, got {valid!r}")
         row = {"token": token, "valid": valid == "True"}
-        for column in METRIC_COLUMNS:
+        for column in table.metric_columns:
             text = record[columns[column]].strip() if column in columns else ""
             try:
                 row[column] = math.nan if text == "" else float(text)

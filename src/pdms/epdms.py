@@ -300,17 +300,49 @@ def human_penalty_filter(raw: dict[str, np.ndarray], human: dict[str, float]
 
 def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDMSConfig()) -> EPDMSResult:
     """EPDMS of G candidates (G, 8, 3) (or one (8, 3)) against one v2 scene; EC stays NaN (see module doc)."""
-    cand = _check_candidates(scene.token, candidates)
-    _require_v2(scene)
+    return _score_scenes([(scene, candidates)], config)[0]
+
+
+def _score_scenes(pairs: Sequence[tuple[Scene, np.ndarray]], config: EPDMSConfig) -> list[EPDMSResult]:
+    """EPDMS (EC NaN) of several scenes: their proposals (reference, candidates, human) in one rollout."""
+    plans, poses, inits = [], [], []
+    for scene, candidates in pairs:
+        cand = _check_candidates(scene.token, candidates)
+        _require_v2(scene)
+        v2 = scene.v2
+        filtered = config.human_penalty_filter and v2.frame_type == "original" and v2.human_trajectory is not None
+        scene_poses = _proposal_poses(scene, cand)  # (G + 1, 41, 3)
+        if filtered:
+            human = candidate_poses_to_global(scene.ego.rear_axle, scene.ego.timestamp_us, v2.human_trajectory[None])
+            scene_poses = np.concatenate([scene_poses, human], axis=0)
+        plans.append((scene, len(cand), filtered))
+        poses.append(scene_poses)
+        inits.append(np.broadcast_to(scene.initial_state, (len(scene_poses), STATE_DIM)))
+    if len(pairs) > 1:
+        _build_lookups_v2([scene for scene, _ in pairs])
+    init = inits[0][0] if len(pairs) == 1 else np.concatenate(inits, axis=0)
+    states = simulate(init, np.concatenate(poses, axis=0) if len(poses) > 1 else poses[0], config)
+    ends = np.cumsum([len(p) for p in poses])
+    return [_scene_result(scene, num_g, filtered, states[end - len(p): end], config)
+            for (scene, num_g, filtered), p, end in zip(plans, poses, ends)]
+
+
+def _build_lookups_v2(scenes: Sequence[Scene]) -> None:
+    """The map indices and log-replay object tables of many scenes in bulk calls (values as built one by one)."""
+    from .geometry import MapIndex, ObjectTable
+
+    todo = [s for s in scenes if "map_index" not in s.__dict__]
+    for scene, index in zip(todo, MapIndex.build_many([(s.map_objects, s.route_lane_ids) for s in todo])):
+        scene.__dict__["map_index"] = index  # what functools.cached_property stores
+    observations = list({id(o): o for o in map(log_replay_observation, scenes) if "table" not in o.__dict__}.values())
+    for obs, table in zip(observations, ObjectTable.build_many(observations)):
+        obs.__dict__["table"] = table
+
+
+def _scene_result(scene: Scene, num_g: int, filtered: bool, states: np.ndarray, config: EPDMSConfig) -> EPDMSResult:
+    """One scene's result from its simulated proposals (G + 1 [+ 1 human], 41, 11)."""
     v2 = scene.v2
-    filtered = config.human_penalty_filter and v2.frame_type == "original" and v2.human_trajectory is not None
-    poses = _proposal_poses(scene, cand)  # (G + 1, 41, 3)
-    if filtered:
-        human = candidate_poses_to_global(scene.ego.rear_axle, scene.ego.timestamp_us, v2.human_trajectory[None])
-        poses = np.concatenate([poses, human], axis=0)
-    states = simulate(scene.initial_state, poses, config)
     history = None if v2.past_human is None else history_states(v2.past_human)
-    num_g = len(cand)
     m = proposal_metrics_v2(scene, states[: num_g + 1], config, history)
 
     mult = m.multiplier
@@ -384,12 +416,18 @@ def add_extended_comfort(results: Sequence[EPDMSResult], config: EPDMSConfig = E
 
 
 def score_epdms_batch(items: Iterable[Scenario | tuple[Scene, np.ndarray]],
-                      config: EPDMSConfig = EPDMSConfig()) -> list[EPDMSResult]:
-    """EPDMS of many scenes, EC included: ``Scenario`` items (their stored candidate) or (scene, candidates)."""
-    results = []
-    for item in items:
-        results.append(score_epdms(*scene_and_candidates(item), config))
-    return add_extended_comfort(results, config)
+                      config: EPDMSConfig = EPDMSConfig(), batch: int = 64,
+                      extended_comfort: bool = True) -> list[EPDMSResult]:
+    """EPDMS of many scenes, EC included: ``Scenario`` items (their stored candidate) or (scene, candidates).
+
+    The proposals of up to ``batch`` consecutive scenes are rolled out together (one ``simulate`` call) and
+    their map indices and object tables built in bulk; the metrics are computed per scene. The rollout's
+    floating-point path depends on the batch size (``pdms.rollout``), so the last bits of a result depend on
+    which scenes were batched with it (values agree to about 1e-10). ``extended_comfort=False`` leaves EC NaN
+    (pair the results later with :func:`add_extended_comfort`)."""
+    pairs = [scene_and_candidates(item) for item in items]
+    results = [r for start in range(0, len(pairs), batch) for r in _score_scenes(pairs[start:start + batch], config)]
+    return add_extended_comfort(results, config) if extended_comfort else results
 
 
 def mean_row(rows: Sequence[dict]) -> dict:

@@ -1,26 +1,33 @@
 """``pdms-score --metric epdms``: NAVSIM v2.2's extended score and its one-stage result CSV.
 
-Two-frame extended comfort pairs each token with its predecessor in the log, so a run scores every scene
-first (in this process) and writes the CSV once at the end, atomically; there is no resume. Input
-problems are handled as for the v1.1 score (``pdms.cli``): invalid rows with NaN metrics, the problems
-report next to the output, exit status 1 with ``--strict``.
+The run is :func:`pdms.cli.run` (the same inputs, problems report, run record, incremental atomic result
+file, resume and worker processes as the v1.1 score); this module holds what differs:
+
+* **Work units are logs.** Two-frame extended comfort (EC) pairs each token with its predecessor in the same
+  log, so the tokens of one log are scored together, by one :func:`score_epdms_chunk` call (a worker gets
+  whole logs), and EC is exact whatever the number of workers. A chunk is exactly one log, always, so a
+  token's numbers (whose last bits depend on which proposals share a rollout batch) are the same with any
+  number of workers and after a resume.
+* **Resume** keeps the rows of OUT; a log with any token still to score is scored again as a whole (its
+  finished tokens only to give their successors their predecessor's simulated states; their rows are
+  kept from OUT, not replaced), so the final file equals a single uninterrupted run byte for byte.
+* The CSV is NAVSIM v2's one-stage file (:func:`format_epdms_csv`).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
 
 from .config import EPDMSConfig
-from .csv_io import atomic_write_text, read_trajectories
-from .epdms import AVERAGE_TOKEN, COLUMNS, add_extended_comfort, mean_row, score_epdms
+from .csv_io import atomic_write_text
+from .epdms import AVERAGE_TOKEN, COLUMNS, add_extended_comfort, mean_row, score_epdms, score_epdms_batch
+from .parallel import ItemResult, ScoreItem, _error_text
 from .results import EPDMS, invalid_row
 
 SUMMARY = EPDMS.labelled()  # (label, column) of every metric, NC ... EC, EPDMS
@@ -35,71 +42,76 @@ def format_epdms_csv(rows: Sequence[dict]) -> str:
     return frame.to_csv(lineterminator="\n")
 
 
-def run_epdms(args: argparse.Namespace) -> int:
-    from .cli import (CLIError, Problem, _print_problems, build_config, load_loader, load_scenes, plan_run,
-                      problems_path, write_problems)
+def write_epdms_csv(path: Path, rows: Sequence[dict]) -> None:
+    """Write the one-stage CSV atomically (the writer of :class:`pdms.resume.IncrementalResults`)."""
+    atomic_write_text(Path(path), format_epdms_csv(rows))
 
-    out = Path(args.out)
-    report = problems_path(out)
-    if args.trajectories and Path(args.trajectories).resolve() in {p.resolve() for p in (out, report)}:
-        raise CLIError(f"--out {out} would overwrite the trajectory file {args.trajectories}")
-    if args.resume:
-        raise CLIError("--resume is not available with --metric epdms (extended comfort needs every token "
-                       "scored in one run)")
-    config = build_config(args, EPDMSConfig) or EPDMSConfig()
-    trajectories = read_trajectories(args.trajectories) if args.trajectories else None
-    plan = plan_run(load_scenes(args.scenes, load_loader(args.loader)), trajectories)
-    v1_scenes = [item.token for item in plan.items if getattr(item.scene, "v2", None) is None]
-    if v1_scenes:
-        raise CLIError(f"--metric epdms needs NAVSIM v2 scenes (a v2.2 metric-cache folder or interchange files "
-                       f"of format_version 2); {len(v1_scenes)} scene(s) are v1.1, e.g. {v1_scenes[0]}")
-    problems = list(plan.problems)
-    start = time.perf_counter()
-    results, result_tokens, rows_of = [], [], {}
-    for item in plan.items:
-        try:
-            result = score_epdms(item.scene, item.candidates, config)
-        except (ValueError, ArithmeticError) as exc:
-            problems.append(Problem(item.token, "scoring_error", f"token {item.token}: {exc}"))
-            rows_of[item.token] = [invalid_row(t, EPDMS) for t in item.tokens()]
+
+def log_chunks(items: Sequence[ScoreItem], done: set[str]) -> tuple[list[ScoreItem], list[tuple[int, int]]]:
+    """The items of every log with a token not in ``done``, log by log (logs in order of first appearance, tokens
+    in input order within a log), and each log's (start, stop) range: one chunk per log."""
+    logs: dict[str, list[ScoreItem]] = {}
+    for item in items:
+        logs.setdefault(item.scene.v2.log_name, []).append(item)
+    ordered, bounds = [], []
+    for members in logs.values():
+        if all(done.issuperset(item.tokens()) for item in members):
             continue
-        results.append(result)
-        result_tokens.append(item.tokens())
+        bounds.append((len(ordered), len(ordered) + len(members)))
+        ordered.extend(members)
+    return ordered, bounds
+
+
+def score_epdms_chunk(items: Sequence[ScoreItem], first: int, config: Any) -> list[ItemResult]:
+    """Score the items of one log together (rollouts batched, EC paired among them); ``first``: index of
+    ``items[0]`` in the whole input.
+
+    If the batch raises, the items are scored one by one, so only the scenes that fail become invalid rows
+    (EC then pairs the others). A pairing that NAVSIM would refuse (two tokens of a log 0 s apart, unequal
+    candidate counts) raises :class:`pdms.ScenarioError`: the run stops, as for a bad scene file.
+    """
+    config = config or EPDMSConfig()
+    start = time.perf_counter()
+    pairs = [(item.scene, np.asarray(item.candidates, dtype=np.float64)) for item in items]
     try:
-        results = add_extended_comfort(results, config)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from exc
-    for result, tokens in zip(results, result_tokens):
-        rows_of[result.token] = [{**row, "token": tok} for row, tok in zip(result.rows(), tokens)]
-    for row in plan.invalid_rows:
-        rows_of[row["token"]] = [invalid_row(row["token"], EPDMS)]
-    rows = [row for token in plan.order for row in rows_of.get(token, [])]
-    seconds = time.perf_counter() - start
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, format_epdms_csv(rows))
-    rank = {token: i for i, token in enumerate(plan.order)}
-    problems.sort(key=lambda p: rank.get(p.token, len(rank)))
-    if problems:
-        write_problems(report, problems)
-    elif report.exists():
-        report.unlink()
-    _print_problems(problems, args.show_problems, report)
-    print(format_summary(rows, seconds, len(results)))
-    print(f"pdms-score: wrote {out}" + (f" and {report}" if problems else ""))
-    return 1 if args.strict and (problems or not all(r["valid"] for r in rows)) else 0
+        results: list = score_epdms_batch(pairs, config, extended_comfort=False)
+        errors: list[str | None] = [None] * len(items)
+    except Exception:  # noqa: BLE001 - find the failing scenes; the others are still scored
+        results, errors = [], []
+        for scene, candidates in pairs:
+            try:
+                results.append(score_epdms(scene, candidates, config))
+                errors.append(None)
+            except Exception as exc:  # noqa: BLE001 - a failure of one scene must not end the run
+                results.append(None)
+                errors.append(_error_text(exc))
+    scored = [k for k, r in enumerate(results) if r is not None]
+    for k, paired in zip(scored, add_extended_comfort([results[k] for k in scored], config)):
+        results[k] = paired
+    share = (time.perf_counter() - start) / max(1, len(items))
+    out = []
+    for k, (item, result, error) in enumerate(zip(items, results, errors)):
+        tokens = item.tokens()
+        rows = ([invalid_row(t, EPDMS) for t in tokens] if result is None
+                else [{**row, "token": t} for row, t in zip(result.rows(), tokens)])
+        out.append(ItemResult(first + k, item.token, rows, error, share))
+    return out
 
 
-def format_summary(rows: Sequence[dict], seconds: float, scored: int) -> str:
+def check_v2(plan_items: Sequence[ScoreItem]) -> str | None:
+    """The error message when some scene is not a v2 scene, else None."""
+    v1_scenes = [item.token for item in plan_items if getattr(item.scene, "v2", None) is None]
+    if v1_scenes:
+        return (f"--metric epdms needs NAVSIM v2 scenes (a v2.2 metric-cache folder or interchange files of "
+                f"format_version 2); {len(v1_scenes)} scene(s) are v1.1, e.g. {v1_scenes[0]}")
+    return None
+
+
+def format_summary(rows: Sequence[dict], seconds: float, scored: int, workers: int = 1) -> str:
     valid = sum(1 for r in rows if r["valid"])
     means = mean_row(rows)
     lines = [f"pdms-score: EPDMS (NAVSIM v2.2), {len(rows)} rows ({valid} valid, {len(rows) - valid} invalid); "
-             f"{scored} scenes scored in {seconds:.1f} s",
+             f"{scored} scenes scored in this run in {seconds:.1f} s ({workers} worker{'s' if workers != 1 else ''})",
              f"  {'metric':<6} {'mean':>8}   (over valid rows; NAVSIM's {AVERAGE_TOKEN} row)"]
     lines += [f"  {label:<6} {'n/a' if math.isnan(means[c]) else f'{means[c]:.4f}':>8}" for label, c in SUMMARY]
     return "\n".join(lines)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from .cli import main
-
-    sys.exit(main())

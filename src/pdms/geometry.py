@@ -232,9 +232,14 @@ def _enclosing_quads(polygons: np.ndarray) -> dict:
     u = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     v = np.stack([-u[:, 1], u[:, 0]], axis=1)
     axes = np.stack([u, v, -u, -v], axis=1)  # (M, 4, 2) inward normals of the four sides
-    proj = np.einsum("vkj,vj->vk", axes[owner], pts)  # (V, 4)
+    # (V, 4) projections of each vertex on its polygon's four axes (u, v, -u, -v): two products per vertex
+    pu = u[owner, 0] * pts[:, 0] + u[owner, 1] * pts[:, 1]
+    pv = v[owner, 0] * pts[:, 0] + v[owner, 1] * pts[:, 1]
+    proj = np.stack([pu, pv, -pu, -pv], axis=1)
     lowest = np.full((num, 4), np.inf)
-    np.minimum.at(lowest, owner, proj)
+    if len(owner):  # owner is sorted (coordinates come polygon by polygon): a segmented minimum
+        first = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        lowest[owner[first]] = np.minimum.reduceat(proj, first, axis=0)
     ridx = np.flatnonzero(rest & np.isfinite(lowest).all(axis=1))
     planes[ridx, :, :2] = axes[ridx]
     planes[ridx, :, 2] = lowest[ridx] - HALF_PLANE_TOLERANCE

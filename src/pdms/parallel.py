@@ -134,9 +134,14 @@ def score_chunk(items: Sequence[ScoreItem], first: int, batch_fn: BatchFn | None
     return [ItemResult(first + k, item.token, r, None, share) for k, (item, r) in enumerate(zip(items, rows))]
 
 
+ChunkFn = Callable[[Sequence[ScoreItem], int, Any], list[ItemResult]]  # (items, index of items[0], config)
+
+
 def _score_bounds(items: Sequence[ScoreItem], bounds: tuple[int, int], score_fn: ScoreFn | None,
-                  batch_fn: BatchFn | None, config: Any) -> list[ItemResult]:
+                  batch_fn: BatchFn | None, config: Any, chunk_fn: ChunkFn | None = None) -> list[ItemResult]:
     start, stop = bounds
+    if chunk_fn is not None:
+        return chunk_fn(items[start:stop], start, config)
     if score_fn is not None:
         return [score_one(items[i], i, score_fn, config) for i in range(start, stop)]
     return score_chunk(items[start:stop], start, batch_fn, config)
@@ -180,17 +185,17 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(items: Sequence[ScoreItem], score_fn: ScoreFn | None, batch_fn: BatchFn | None,
-                 config: Any, parent_pid: int | None = None) -> None:
+                 config: Any, parent_pid: int | None = None, chunk_fn: ChunkFn | None = None) -> None:
     if parent_pid is not None:  # a killed parent must not leave workers behind
         die_with_parent(parent_pid)
     # Ctrl-C reaches the whole process group: let only the parent react (it saves results, ends the workers).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _WORKER.update(items=items, score_fn=score_fn, batch_fn=batch_fn, config=config)
+    _WORKER.update(items=items, score_fn=score_fn, batch_fn=batch_fn, config=config, chunk_fn=chunk_fn)
 
 
 def _score_range(bounds: tuple[int, int]) -> list[ItemResult]:
     w = _WORKER
-    return _score_bounds(w["items"], bounds, w["score_fn"], w["batch_fn"], w["config"])
+    return _score_bounds(w["items"], bounds, w["score_fn"], w["batch_fn"], w["config"], w["chunk_fn"])
 
 
 def _chunks(count: int, size: int) -> list[tuple[int, int]]:
@@ -208,28 +213,37 @@ def resolve_workers(workers: int) -> int:
 
 def iter_scores(items: Sequence[ScoreItem], *, workers: int = 1, config: Any = None,
                 score_fn: ScoreFn | None = None, batch_fn: BatchFn | None = None, chunk_size: int | None = None,
-                progress: bool | None = False) -> Iterator[ItemResult]:
+                progress: bool | None = False, chunk_fn: ChunkFn | None = None,
+                bounds: Sequence[tuple[int, int]] | None = None) -> Iterator[ItemResult]:
     """Yield one ItemResult per item, in input order, scoring with ``workers`` processes (1 = in this process).
 
     By default each chunk of consecutive scenes is scored with one ``pdms.score_batch`` call (``batch_fn``
-    replaces it); with ``score_fn`` (e.g. ``pdms.score``) every scene is scored by its own call instead. Under
-    the ``spawn`` start method these functions must be module-level. ``chunk_size``: scenes per chunk (default
-    ``count // (8 * workers)`` clipped to 1..32). ``progress``: a tqdm bar on stderr (None = only when stderr is
-    a terminal).
+    replaces it); with ``score_fn`` (e.g. ``pdms.score``) every scene is scored by its own call instead; with
+    ``chunk_fn(items, first, config) -> [ItemResult]`` a chunk is scored by that function (e.g. EPDMS, whose
+    extended comfort pairs the scenes of a chunk). Under the ``spawn`` start method these functions must be
+    module-level. ``chunk_size``: scenes per chunk (default ``count // (8 * workers)`` clipped to 1..32);
+    ``bounds``: the chunks as (start, stop) index ranges instead, covering the items in order. ``progress``: a
+    tqdm bar on stderr (None = only when stderr is a terminal).
     """
     from tqdm import tqdm
 
     workers = resolve_workers(workers)
     count = len(items)
-    if chunk_size is None:
-        chunk_size = max(1, min(32, count // max(1, 8 * workers)))
-    bounds = _chunks(count, chunk_size)
+    if bounds is None:
+        if chunk_size is None:
+            chunk_size = max(1, min(32, count // max(1, 8 * workers)))
+        bounds = _chunks(count, chunk_size)
+    else:
+        bounds = [(int(a), int(b)) for a, b in bounds]
+        stops = [0] + [b for _, b in bounds]
+        if any(a != stop or b <= a for (a, b), stop in zip(bounds, stops)) or stops[-1] != count:
+            raise ValueError(f"bounds must cover the {count} items in order with non-empty chunks")
     bar = tqdm(total=count, unit="scene", desc="pdms-score", disable=None if progress is None else not progress,
                dynamic_ncols=True)
     try:
         if workers == 1 or len(bounds) <= 1:
             for chunk_bounds in bounds:
-                chunk = _score_bounds(items, chunk_bounds, score_fn, batch_fn, config)
+                chunk = _score_bounds(items, chunk_bounds, score_fn, batch_fn, config, chunk_fn)
                 yield from chunk
                 bar.update(len(chunk))
             return
@@ -237,7 +251,7 @@ def iter_scores(items: Sequence[ScoreItem], *, workers: int = 1, config: Any = N
         context = mp.get_context("fork" if "fork" in methods else "spawn")
         pool = ProcessPoolExecutor(max_workers=min(workers, len(bounds)), mp_context=context,
                                    initializer=_init_worker,
-                                   initargs=(items, score_fn, batch_fn, config, os.getpid()))
+                                   initargs=(items, score_fn, batch_fn, config, os.getpid(), chunk_fn))
         try:
             # Own futures rather than pool.map: map cancels its futures when abandoned, which races with
             # terminating the workers on Python < 3.12.

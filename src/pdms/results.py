@@ -45,6 +45,7 @@ class ResultTable:
     keys: tuple[str, ...]  # metric attributes in the CSV's column order (after token, valid)
     score_label: str  # label of the aggregate ``score`` column
     average_token: str  # token of the mean row NAVSIM appends
+    optional: tuple[str, ...] = ()  # metrics a valid row may leave empty (EPDMS: EC of a token without predecessor)
 
     @property
     def metric_columns(self) -> tuple[str, ...]:
@@ -65,7 +66,7 @@ class ResultTable:
 
 PDMS = ResultTable(("nc", "dac", "ep", "ttc", "comfort", "ddc", "score"), "PDMS", "average")  # NAVSIM v1.1
 EPDMS = ResultTable(("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score"), "EPDMS",
-                    "average_all_frames")  # NAVSIM v2.2 one-stage
+                    "average_all_frames", optional=("ec",))  # NAVSIM v2.2 one-stage
 PDMS_SUBSCORES = ("nc", "dac", "ep", "ttc", "comfort")  # what the v1.1 PDMS aggregates (DDC has weight 0)
 REPORT_KEYS = ("nc", "dac", "ttc", "comfort", "ep", "score")  # v1.1 in the order NAVSIM papers report it
 

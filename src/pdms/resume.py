@@ -44,13 +44,16 @@ class IncrementalResults:
     duration, so that rewriting a large file never takes more than about 5 % of a run; 0 = at every add), and
     always by :meth:`flush`.
     ``before_flush`` is called before each write (e.g. side files that a resume checks the CSV against),
-    ``on_flush`` after it (e.g. to write a problems report alongside).
+    ``on_flush`` after it (e.g. to write a problems report alongside). ``write(path, rows)`` writes the file
+    atomically (default: NAVSIM v1.1's CSV, :func:`pdms.csv_io.write_results_csv`).
     """
 
     def __init__(self, path: str | os.PathLike, order: Sequence[str], existing: Sequence[Mapping] = (),
                  flush_interval_s: float = 5.0, on_flush: Callable[[], None] | None = None,
-                 before_flush: Callable[[], None] | None = None):
+                 before_flush: Callable[[], None] | None = None,
+                 write: Callable[[Path, Sequence[Mapping]], None] = write_results_csv):
         self.path = Path(path)
+        self.write = write
         self.flush_interval_s = flush_interval_s  # s between automatic rewrites
         self.on_flush = on_flush
         self.before_flush = before_flush
@@ -85,7 +88,7 @@ class IncrementalResults:
         if self.before_flush is not None:
             self.before_flush()
         start = time.monotonic()
-        write_results_csv(self.path, self.rows())
+        self.write(self.path, self.rows())
         self._last_flush = time.monotonic()
         self._last_write_s = self._last_flush - start
         self.writes += 1
