@@ -1,7 +1,7 @@
 """Benchmark of the PDM scorer on the golden set (not a test: it prints figures and ratios).
 
     python benchmarks/bench_pdms.py [--golden DIR] [--repeat 3] [--json out.json]
-    python benchmarks/bench_pdms.py --end-to-end [--repeat 3] [--profile]
+    python benchmarks/bench_pdms.py --end-to-end [--repeat 3] [--profile] [--scene-cache]
 
 Reports, on this machine and in this process:
 
@@ -296,7 +296,7 @@ def report(figures: dict, official: dict) -> str:
 
 
 def bench_end_to_end(golden: Path, scenes: int | None, repeat: int, profile: bool, top: int,
-                     workdir: Path) -> dict:
+                     workdir: Path, scene_cache: bool = False) -> dict:
     """Best-of-``repeat`` CPU and wall time of ``pdms-score SCENES --trajectories CSV --out OUT`` (in process)."""
     import contextlib
     import io
@@ -314,6 +314,8 @@ def bench_end_to_end(golden: Path, scenes: int | None, repeat: int, profile: boo
     write_trajectories(trajectories, {s.token: s.candidate for s in scenarios})
     argv = [str(source), "--trajectories", str(trajectories), "--out", str(workdir / "results.csv"),
             "--no-resume", "--no-progress"]
+    if scene_cache:  # the warm-up run below fills the cache, the timed runs read it
+        argv += ["--scene-cache", str(workdir / "scene_cache")]
 
     def once() -> tuple[float, float]:
         start, start_cpu = time.perf_counter(), time.process_time()
@@ -348,7 +350,8 @@ def report_end_to_end(f: dict, official: dict, load: float, cpus: int) -> str:
     ref = official["time_ms"] + official["build_ms"]
     lines = [
         f"pdms-score end to end on the golden set ({f['scenes']} scenes, {cpus} CPUs visible, load average "
-        f"{load:.1f} at the start, best of {f['repeat']} runs, one process)",
+        f"{load:.1f} at the start, best of {f['repeat']} runs, one process"
+        f"{', warm --scene-cache' if f.get('scene_cache') else ''})",
         f"  command: {f['command']}",
         "",
         "| measurement | ms / scene | vs official `pdm_score()` + object build |",
@@ -381,6 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--end-to-end", action="store_true",
                         help="time the whole pdms-score command (files read and written) instead")
     parser.add_argument("--profile", action="store_true", help="with --end-to-end: cProfile one more run")
+    parser.add_argument("--scene-cache", action="store_true",
+                        help="with --end-to-end: pass --scene-cache (a folder filled by the warm-up run, so the "
+                             "timed runs read the binary scene cache instead of the JSON)")
     args = parser.parse_args(argv)
     global _clock
     _clock = CLOCKS[args.clock]
@@ -395,8 +401,9 @@ def main(argv: list[str] | None = None) -> int:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         with tempfile.TemporaryDirectory(prefix="bench_pdms_") as tmp:
-            figures = bench_end_to_end(args.golden, args.scenes, args.repeat, args.profile, args.top, Path(tmp))
-        figures.update(repeat=args.repeat, load=load, cpus=cpus)
+            figures = bench_end_to_end(args.golden, args.scenes, args.repeat, args.profile, args.top, Path(tmp),
+                                       args.scene_cache)
+        figures.update(repeat=args.repeat, load=load, cpus=cpus, scene_cache=args.scene_cache)
         print(report_end_to_end(figures, official, load, cpus))
         if args.json:
             args.json.write_text(json.dumps({"figures": figures, "official": official}, indent=1))

@@ -19,9 +19,11 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import importlib
 import io
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -37,6 +39,7 @@ from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomi
 from pdms.parallel import ScoreItem, ScoringAborted, iter_scores, resolve_workers
 from pdms.results import EPDMS, PDMS, invalid_row, mean_metrics
 from pdms.scenario import ScenarioError
+from pdms.scene_cache import load_scenarios_cached
 from pdms.resume import (IncrementalResults, ResumeError, check_resume, fingerprint, run_record_path,
                          write_fingerprint)
 
@@ -87,6 +90,25 @@ def load_loader(spec: str) -> Callable[[str], Sequence[Any]]:
         return getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError, ValueError) as exc:
         raise CLIError(f"--loader {spec}: cannot import ({exc})") from exc
+
+
+DEFAULT_LOADER = "pdms:load_scenarios"
+
+
+def scene_loader(args: argparse.Namespace) -> Callable[[str], Sequence[Any]]:
+    """The ``--loader`` callable, or with ``--scene-cache DIR`` the default loader through that cache."""
+    if args.scene_cache is None:
+        return load_loader(args.loader)
+    if args.loader != DEFAULT_LOADER:
+        raise CLIError(f"--scene-cache works with the default loader ({DEFAULT_LOADER}), not --loader {args.loader}")
+    folder = Path(args.scene_cache)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CLIError(f"--scene-cache {folder}: cannot create the folder ({exc.strerror or exc})") from None
+    if not os.access(folder, os.W_OK):
+        raise CLIError(f"--scene-cache {folder}: the folder is not writable")
+    return functools.partial(load_scenarios_cached, cache_dir=folder)
 
 
 def scenario_token(scenario: Any) -> str:
@@ -318,9 +340,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a numeric PDMSConfig field (repeatable), e.g. --set ttc_weight=5 or "
                              "--set static_collision_score=0.5")
-    parser.add_argument("--loader", default="pdms:load_scenarios", metavar="MODULE:FUNC",
+    parser.add_argument("--loader", default=DEFAULT_LOADER, metavar="MODULE:FUNC",
                         help="callable that turns one SCENES path into scenarios with .scene, .candidate and a "
                              "token (default: %(default)s); lets other cache formats plug in")
+    parser.add_argument("--scene-cache", metavar="DIR", default=None,
+                        help="keep parsed interchange files as binary .npz entries in DIR (named by the SHA-256 "
+                             "of each file's bytes; no pickle) and read them from there next time: the same "
+                             "scenes, several times faster to load (default loader only)")
     parser.add_argument("--flush-every", type=float, default=5.0, metavar="SECONDS",
                         help="how often OUT is rewritten while scoring (default: %(default)s)")
     parser.add_argument("--strict", action="store_true",
@@ -367,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--show-problems must be >= 0, got {args.show_problems}")
     config = (build_config(args, EPDMSConfig) or EPDMSConfig()) if epdms else build_config(args)
     trajectories = read_trajectories(args.trajectories) if args.trajectories else None
-    scenes = load_scenes(args.scenes, load_loader(args.loader))
+    scenes = load_scenes(args.scenes, scene_loader(args))
     plan = plan_run(scenes, trajectories)
     if epdms:
         refused = epdms_cli.check_v2(plan.items)

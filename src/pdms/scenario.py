@@ -29,6 +29,11 @@ from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 import numpy as np
 import shapely
 
+try:  # optional: a faster JSON decoder (pdms.scenario.json_loads gives the same objects without it)
+    import orjson
+except ImportError:  # pragma: no cover - depends on the environment
+    orjson = None
+
 from .config import CANDIDATE_SAMPLING, OBJECT_TYPES
 from .interpolation import reference_poses_to_steps
 
@@ -641,32 +646,57 @@ def _gc_paused() -> Iterator[None]:
             gc.enable()
 
 
-def _iter_dicts(file: Path) -> Iterator[tuple[str, dict]]:
-    """(location, object) pairs of one file; location is 'file:line' for JSON Lines."""
+_DIGIT_RUN = b"0" * 19  # 19 digits in a row: an integer orjson may not return as Python's json does
+_DIGITS_TO_ZERO = bytes(48 if 48 <= b <= 57 else 120 for b in range(256))  # bytes.translate: digit -> "0"
+
+
+def json_loads(text: str) -> Any:
+    """``json.loads(text)``, exactly: the same objects or the same exception.
+
+    With the optional ``orjson`` installed (``pip install orjson``; about 2x faster on scenario files) it
+    decodes the text when its result is known to equal the standard library's: orjson rounds floats
+    correctly, as Python does, but returns integers beyond 64 bits as floats (rounded differently), so any
+    text with 19 digits in a row goes to ``json.loads``, and so does everything orjson refuses (``NaN``,
+    ``Infinity``, numbers beyond the float range, lone surrogates, deep nesting), which then parses or raises
+    exactly as without orjson."""
+    if orjson is not None and _DIGIT_RUN not in text.encode("utf-8", "surrogatepass").translate(_DIGITS_TO_ZERO):
+        try:
+            return orjson.loads(text)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(text)
+
+
+def _decode_line(line: str, where: str) -> Any:
+    try:
+        return json_loads(line)
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"{where}: invalid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise ScenarioError(f"{where}: JSON nested too deeply to be a scenario") from None
+
+
+def _iter_dicts(file: Path) -> Iterator[tuple[str, Any, bool]]:
+    """(location, item, encoded) of one file; location is 'file:line' for JSON Lines, where the item is the
+    line's text (``encoded``, decoded by the caller with :func:`_decode_line`, so that decoding and building
+    share one pause of the garbage collector), else a decoded object."""
     opener = gzip.open if file.name.endswith(".gz") else open
     try:
         with opener(file, "rt", encoding="utf-8") as fh:
             if file.name.endswith((".jsonl", ".jsonl.gz")):
                 for lineno, line in enumerate(fh, 1):
                     if line.strip():
-                        try:
-                            with _gc_paused():
-                                item = json.loads(line)
-                        except json.JSONDecodeError as exc:
-                            raise ScenarioError(f"{file}:{lineno}: invalid JSON ({exc.msg})") from None
-                        except RecursionError:
-                            raise ScenarioError(f"{file}:{lineno}: JSON nested too deeply to be a scenario") from None
-                        yield f"{file}:{lineno}", item
+                        yield f"{file}:{lineno}", line, True
             else:
                 try:
                     with _gc_paused():
-                        data = json.load(fh)
+                        data = json_loads(fh.read())
                 except json.JSONDecodeError as exc:
                     raise ScenarioError(f"{file}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
                 except RecursionError:
                     raise ScenarioError(f"{file}: JSON nested too deeply to be a scenario file") from None
                 for i, item in enumerate(data if isinstance(data, list) else [data]):
-                    yield f"{file}[{i}]", item
+                    yield f"{file}[{i}]", item, False
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{file}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError; zlib.error: corrupt data
@@ -696,15 +726,23 @@ def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -
         yield from iter_metric_cache(path)
         return
     for file in _scenario_files(path):
-        for where, item in _iter_dicts(file):
+        yield from file_scenarios(file, require_candidate)
+
+
+def file_scenarios(file: Path, require_candidate: bool = False) -> Iterator[Scenario]:
+    """The scenarios of one interchange file (.json, .jsonl, .jsonl.gz), in order."""
+    for where, item, encoded in _iter_dicts(file):
+        with _gc_paused():  # the parsed object is freed before the collector runs again
+            if encoded:
+                item = _decode_line(item, where)
             try:
-                with _gc_paused():
-                    scenario = scenario_from_dict(item, require_candidate=require_candidate)
+                scenario = scenario_from_dict(item, require_candidate=require_candidate)
             except ScenarioError as exc:
                 raise ScenarioError(f"{where}: {exc}") from None
             except RecursionError:
                 raise ScenarioError(f"{where}: a value is nested too deeply") from None
-            yield scenario
+            del item
+        yield scenario
 
 
 def load_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -> list[Scenario]:
