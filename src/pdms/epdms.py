@@ -22,7 +22,7 @@ has no predecessor among the scored ones.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -38,7 +38,7 @@ from .metrics.comfort import EXTENDED_COMFORT_TERMS, comfort_terms_v2, extended_
 from .metrics.lane_keeping import lane_keeping
 from .metrics.traffic_light import traffic_light_compliance
 from .results import EPDMS, mean_metrics, result_rows
-from .scenario import Observation, Scenario, ScenarioError, Scene
+from .scenario import Observation, Scenario, ScenarioError, Scene, build_lookups
 from .scene_v2 import PastHuman
 from .se2 import POINT, STATE_DIM, StateIndex, principal_value
 
@@ -69,6 +69,10 @@ class EPDMSProposalMetrics:
     @property
     def multiplier(self) -> np.ndarray:
         return self.nc * self.dac * self.tlc * self.ddc  # NAVSIM's MultiMetricIndex order
+
+    def take(self, sel: slice) -> "EPDMSProposalMetrics":
+        """The metrics of proposals ``sel``."""
+        return EPDMSProposalMetrics(**{f.name: getattr(self, f.name)[sel] for f in fields(self)})
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,11 +333,9 @@ def _score_scenes(pairs: Sequence[tuple[Scene, np.ndarray]], config: EPDMSConfig
 
 def _build_lookups_v2(scenes: Sequence[Scene]) -> None:
     """The map indices and log-replay object tables of many scenes in bulk calls (values as built one by one)."""
-    from .geometry import MapIndex, ObjectTable
+    from .geometry import ObjectTable
 
-    todo = [s for s in scenes if "map_index" not in s.__dict__]
-    for scene, index in zip(todo, MapIndex.build_many([(s.map_objects, s.route_lane_ids) for s in todo])):
-        scene.__dict__["map_index"] = index  # what functools.cached_property stores
+    build_lookups(scenes)  # map indices and the logged observations' tables (log replay needs them)
     observations = list({id(o): o for o in map(log_replay_observation, scenes) if "table" not in o.__dict__}.values())
     for obs, table in zip(observations, ObjectTable.build_many(observations)):
         obs.__dict__["table"] = table
@@ -343,7 +345,10 @@ def _scene_result(scene: Scene, num_g: int, filtered: bool, states: np.ndarray, 
     """One scene's result from its simulated proposals (G + 1 [+ 1 human], 41, 11)."""
     v2 = scene.v2
     history = None if v2.past_human is None else history_states(v2.past_human)
-    m = proposal_metrics_v2(scene, states[: num_g + 1], config, history)
+    # one metrics pass for all proposals (every metric is per proposal); the human is scored as NAVSIM scores
+    # it alone: without history (HC = 1) and, below, with EP normalised over itself
+    both = proposal_metrics_v2(scene, states, config, history)
+    m = both.take(slice(0, num_g + 1))
 
     mult = m.multiplier
     best = np.maximum(m.progress_raw[0] * mult[0], m.progress_raw[1:] * mult[1:])  # pair (reference, g)
@@ -355,7 +360,7 @@ def _scene_result(scene: Scene, num_g: int, filtered: bool, states: np.ndarray, 
     final = {k: v.copy() for k, v in raw.items()}
     human_values, overridden = None, ()
     if filtered:
-        h = proposal_metrics_v2(scene, states[num_g + 1:], config, None)
+        h = replace(both.take(slice(num_g + 1, None)), hc=np.ones(1), hc_terms=np.ones((1, both.hc_terms.shape[1]), bool))
         h_ep = normalised_progress(h.progress_raw, h.multiplier, config.progress_distance_threshold)
         human_values = {k: float(v[0]) for k, v in _values(h, slice(None), h_ep).items()}
         final, overridden = human_penalty_filter(raw, human_values)

@@ -219,27 +219,32 @@ def _enclosing_quads(polygons: np.ndarray) -> dict:
 
     # everything else: principal-axis rectangle through the extreme exterior vertices
     rest = ~exact & (counts > 0)
-    sel = rest[which]
-    pts, owner = coords[sel], which[sel]
-    n_v = np.bincount(owner, minlength=num).astype(np.float64)
-    safe_n = np.maximum(n_v, 1.0)
-    mean = np.stack([np.bincount(owner, pts[:, 0], num), np.bincount(owner, pts[:, 1], num)], 1) / safe_n[:, None]
-    d = pts - mean[owner]
-    sxx = np.bincount(owner, d[:, 0] * d[:, 0], num)
-    sxy = np.bincount(owner, d[:, 0] * d[:, 1], num)
-    syy = np.bincount(owner, d[:, 1] * d[:, 1], num)
+    # per-polygon sums over all vertices (those of the exact quads too: their results are not used), each
+    # coordinate on its own, so that no (V, k) temporaries are made (V: hundreds of thousands in v2.2 maps)
+    x, y, owner = coords[:, 0], coords[:, 1], which
+    safe_n = np.maximum(counts.astype(np.float64), 1.0)
+    dx = x - (np.bincount(owner, x, num) / safe_n)[owner]
+    dy = y - (np.bincount(owner, y, num) / safe_n)[owner]
+    sxx = np.bincount(owner, dx * dx, num)
+    sxy = np.bincount(owner, dx * dy, num)
+    syy = np.bincount(owner, dy * dy, num)
     angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    u = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    cos, sin = np.cos(angle), np.sin(angle)
+    u = np.stack([cos, sin], axis=1)
+    v = np.stack([-sin, cos], axis=1)
     axes = np.stack([u, v, -u, -v], axis=1)  # (M, 4, 2) inward normals of the four sides
-    # (V, 4) projections of each vertex on its polygon's four axes (u, v, -u, -v): two products per vertex
-    pu = u[owner, 0] * pts[:, 0] + u[owner, 1] * pts[:, 1]
-    pv = v[owner, 0] * pts[:, 0] + v[owner, 1] * pts[:, 1]
-    proj = np.stack([pu, pv, -pu, -pv], axis=1)
+    # each vertex projected on its polygon's axes u and v (on -u, -v: the negatives, so their minima are
+    # minus the maxima); owner is sorted (coordinates come polygon by polygon): segmented minima and maxima
+    pu = cos[owner] * x + sin[owner] * y
+    pv = -sin[owner] * x + cos[owner] * y
     lowest = np.full((num, 4), np.inf)
-    if len(owner):  # owner is sorted (coordinates come polygon by polygon): a segmented minimum
+    if len(owner):
         first = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-        lowest[owner[first]] = np.minimum.reduceat(proj, first, axis=0)
+        at = owner[first]
+        lowest[at, 0] = np.minimum.reduceat(pu, first)
+        lowest[at, 1] = np.minimum.reduceat(pv, first)
+        lowest[at, 2] = -np.maximum.reduceat(pu, first)
+        lowest[at, 3] = -np.maximum.reduceat(pv, first)
     ridx = np.flatnonzero(rest & np.isfinite(lowest).all(axis=1))
     planes[ridx, :, :2] = axes[ridx]
     planes[ridx, :, 2] = lowest[ridx] - HALF_PLANE_TOLERANCE

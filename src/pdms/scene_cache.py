@@ -27,7 +27,8 @@ from typing import Sequence
 import numpy as np
 import shapely
 
-from .scenario import EgoState, MapObject, Observation, Scenario, Scene, _scenario_files, file_scenarios
+from .scenario import (EgoState, MapObject, Observation, Scenario, Scene, _gc_paused, _scenario_files,
+                       file_scenarios)
 
 CACHE_FORMAT = 1  # bump when the layout or the parsed objects change
 _EGO_FLOATS = ("tire_steering_angle", "tire_steering_rate", "angular_velocity", "angular_acceleration")
@@ -164,7 +165,8 @@ def read_entry(entry: Path) -> list[Scenario] | None:
     try:
         with np.load(entry, allow_pickle=False) as data:
             a = {name: data[name] for name in data.files}
-        return _scenarios(a)
+        with _gc_paused():  # tens of thousands of new objects, no cycles
+            return _scenarios(a)
     except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile, EOFError):
         return None
 
