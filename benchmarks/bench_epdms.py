@@ -8,7 +8,8 @@ process, each figure the best of ``--repeat`` passes:
 * reading one ``metric_cache.pkl`` of the v2.2 folder into a ``Scene`` (restricted unpickling + conversion),
   against the official ``load_cache_s`` (nuPlan objects by plain ``pickle``);
 * ``score_epdms`` on a cold scene (its look-ups built inside the call) and on a warm one;
-* ``score_epdms_batch`` over all tokens (EC included), per token;
+* ``score_epdms_batch`` over all tokens (EC included), per token, and once per log (what ``pdms-score --metric
+  epdms`` does: one chunk per log);
 
 against the official ``pdm_score_s`` of ``v2.2/scores.jsonl`` (the official v2.2 ``pdm_score()`` call, human
 filter included; wall time measured by the golden set's authors on their machine: compare with care).
@@ -82,6 +83,17 @@ def main(argv=None) -> int:
         score_epdms_batch(fresh)
         passes.append(time.process_time() - start)
     batch = min(passes) * 1e3 / len(scenes)
+    logs: dict[str, list[int]] = {}  # what pdms-score --metric epdms does: one score_epdms_batch call per log
+    for i, (token, log, _) in enumerate(files):
+        logs.setdefault(log, []).append(i)
+    passes = []
+    for _ in range(args.repeat):
+        fresh = [(pickle.loads(pickle.dumps(s)), c) for s, c in scenes]
+        start = time.process_time()
+        for members in logs.values():
+            score_epdms_batch([fresh[i] for i in members])
+        passes.append(time.process_time() - start)
+    per_log = min(passes) * 1e3 / len(scenes)
 
     med = statistics.median
     print(f"EPDMS on navsim-world v2.2, {len(files)} tokens, candidate {args.candidate}, CPU ms per token "
@@ -92,6 +104,7 @@ def main(argv=None) -> int:
     print(f"  score_epdms, warm scene                              {med(warm_ms):8.2f}   "
           f"{official_score / med(warm_ms):5.1f}x")
     print(f"  score_epdms_batch (cold scenes, EC included), mean   {batch:8.2f}   {official_score / batch:5.1f}x")
+    print(f"  score_epdms_batch per log (pdms-score's chunks), mean {per_log:8.2f}   {official_score / per_log:5.1f}x")
     print(f"  official cache load (mean wall, golden timing)       {official_load:8.2f}")
     print(f"  navsim_cache.load_scene (restricted unpickle + conversion) {med(load_ms):8.2f}   "
           f"{official_load / med(load_ms):5.2f}x")
