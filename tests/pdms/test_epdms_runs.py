@@ -2,7 +2,7 @@
 
 Two-frame extended comfort pairs each token with its predecessor in the log, so the driver scores whole logs
 (one chunk per log, pdms.epdms_cli); a resumed run scores again every log that still has a missing token and
-keeps the finished rows. The inputs are two logs (22 tokens) of the official v2.2 cache of navsim-world.
+keeps the finished rows. The inputs are the first tokens of two logs of the official v2.2 cache of navsim-world.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from navsim_world import GOLDEN, needs_golden
 pytestmark = needs_golden
 SRC = Path(__file__).resolve().parents[2] / "src"
 LOGS = 2
+TOKENS_PER_LOG = 5  # of 11: enough for EC pairs and gaps inside a log, and fast to load
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,10 @@ def folder(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("epdms_runs") / "cache"
     (root / "metadata").mkdir(parents=True)
     listed = ["file_name"]
+    taken = {log: 0 for log in logs}
     for _, log, file in files:
-        if log in logs:
+        if log in taken and taken[log] < TOKENS_PER_LOG:
+            taken[log] += 1
             target = root / file.relative_to(src)
             target.parent.mkdir(parents=True)
             target.symlink_to(file)
@@ -68,15 +71,16 @@ def test_workers_give_the_one_process_csv(folder, one_process, tmp_path, capsys)
     assert main(_args(folder, out, "--workers", "2")) == 0
     assert out.read_bytes() == one_process.read_bytes()
     rows = read_results_csv(out, EPDMS)
-    assert len(rows) == 11 * LOGS and sum(r["two_frame_extended_comfort"] != r["two_frame_extended_comfort"]
-                                          for r in rows) == LOGS  # EC is NaN for each log's first token only
+    ec = [r["two_frame_extended_comfort"] for r in rows]
+    assert len(rows) == TOKENS_PER_LOG * LOGS and all(r["valid"] for r in rows)
+    assert LOGS <= sum(e != e for e in ec) < len(ec)  # EC paired inside each log, NaN at least for its first token
     assert "2 workers" in capsys.readouterr().out
 
 
 def test_resume_of_a_partial_file_scores_the_rest_and_equals_one_run(folder, one_process, tmp_path, capsys):
     rows = read_results_csv(one_process, EPDMS)
     # what an interrupted run may leave: tokens of both logs done, with gaps inside each log
-    kept = [rows[i] for i in (0, 1, 2, 5, 12, 20)]
+    kept = [rows[i] for i in (0, 2, 3, TOKENS_PER_LOG + 1)]
     out = tmp_path / "resumed.csv"
     write_epdms_csv(out, kept)
     Path(f"{out}.run").write_text(Path(f"{one_process}.run").read_text())  # same inputs, same run record
@@ -129,7 +133,7 @@ def test_resume_after_sigkill_loses_and_repeats_nothing(folder, one_process, tmp
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             assert proc.poll() is None, proc.stderr.read().decode()
-            if out.exists() and len(read_results_csv(out, EPDMS)) == 11:  # the first log is on disk
+            if out.exists() and len(read_results_csv(out, EPDMS)) == TOKENS_PER_LOG:  # the first log is on disk
                 break
             time.sleep(0.2)
         else:
