@@ -368,6 +368,8 @@ def write_results_csv(path: str | os.PathLike, rows: Sequence[Mapping], table: R
 def read_results_csv(path: str | os.PathLike, table: ResultTable = PDMS) -> list[dict]:
     """Read the per-token rows of a result CSV written by this module or by NAVSIM (average row dropped).
 
+    ``table``: which result CSV (:data:`pdms.results.PDMS`, v1.1, or :data:`pdms.results.EPDMS`, v2 one-stage).
+
     Raises TrajectoryCSVError if the file is not a result CSV or any row is damaged: a row with more or fewer
     fields than the header (e.g. torn mid-row), an empty token, ``valid`` other than True / False, a metric that
     is not a number, a valid row with an empty metric, or a token listed twice. Such a file must not be

@@ -22,7 +22,7 @@ has no predecessor among the scored ones.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -38,7 +38,7 @@ from .metrics.comfort import EXTENDED_COMFORT_TERMS, comfort_terms_v2, extended_
 from .metrics.lane_keeping import lane_keeping
 from .metrics.traffic_light import traffic_light_compliance
 from .results import EPDMS, mean_metrics, result_rows
-from .scenario import Observation, Scenario, ScenarioError, Scene
+from .scenario import Observation, Scenario, ScenarioError, Scene, build_lookups
 from .scene_v2 import PastHuman
 from .se2 import POINT, STATE_DIM, StateIndex, principal_value
 
@@ -69,6 +69,10 @@ class EPDMSProposalMetrics:
     @property
     def multiplier(self) -> np.ndarray:
         return self.nc * self.dac * self.tlc * self.ddc  # NAVSIM's MultiMetricIndex order
+
+    def take(self, sel: slice) -> "EPDMSProposalMetrics":
+        """The metrics of proposals ``sel``."""
+        return EPDMSProposalMetrics(**{f.name: getattr(self, f.name)[sel] for f in fields(self)})
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,18 +304,51 @@ def human_penalty_filter(raw: dict[str, np.ndarray], human: dict[str, float]
 
 def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDMSConfig()) -> EPDMSResult:
     """EPDMS of G candidates (G, 8, 3) (or one (8, 3)) against one v2 scene; EC stays NaN (see module doc)."""
-    cand = _check_candidates(scene.token, candidates)
-    _require_v2(scene)
+    return _score_scenes([(scene, candidates)], config)[0]
+
+
+def _score_scenes(pairs: Sequence[tuple[Scene, np.ndarray]], config: EPDMSConfig) -> list[EPDMSResult]:
+    """EPDMS (EC NaN) of several scenes: their proposals (reference, candidates, human) in one rollout."""
+    plans, poses, inits = [], [], []
+    for scene, candidates in pairs:
+        cand = _check_candidates(scene.token, candidates)
+        _require_v2(scene)
+        v2 = scene.v2
+        filtered = config.human_penalty_filter and v2.frame_type == "original" and v2.human_trajectory is not None
+        scene_poses = _proposal_poses(scene, cand)  # (G + 1, 41, 3)
+        if filtered:
+            human = candidate_poses_to_global(scene.ego.rear_axle, scene.ego.timestamp_us, v2.human_trajectory[None])
+            scene_poses = np.concatenate([scene_poses, human], axis=0)
+        plans.append((scene, len(cand), filtered))
+        poses.append(scene_poses)
+        inits.append(np.broadcast_to(scene.initial_state, (len(scene_poses), STATE_DIM)))
+    if len(pairs) > 1:
+        _build_lookups_v2([scene for scene, _ in pairs])
+    init = inits[0][0] if len(pairs) == 1 else np.concatenate(inits, axis=0)
+    states = simulate(init, np.concatenate(poses, axis=0) if len(poses) > 1 else poses[0], config)
+    ends = np.cumsum([len(p) for p in poses])
+    return [_scene_result(scene, num_g, filtered, states[end - len(p): end], config)
+            for (scene, num_g, filtered), p, end in zip(plans, poses, ends)]
+
+
+def _build_lookups_v2(scenes: Sequence[Scene]) -> None:
+    """The map indices and log-replay object tables of many scenes in bulk calls (values as built one by one)."""
+    from .geometry import ObjectTable
+
+    build_lookups(scenes)  # map indices and the logged observations' tables (log replay needs them)
+    observations = list({id(o): o for o in map(log_replay_observation, scenes) if "table" not in o.__dict__}.values())
+    for obs, table in zip(observations, ObjectTable.build_many(observations)):
+        obs.__dict__["table"] = table
+
+
+def _scene_result(scene: Scene, num_g: int, filtered: bool, states: np.ndarray, config: EPDMSConfig) -> EPDMSResult:
+    """One scene's result from its simulated proposals (G + 1 [+ 1 human], 41, 11)."""
     v2 = scene.v2
-    filtered = config.human_penalty_filter and v2.frame_type == "original" and v2.human_trajectory is not None
-    poses = _proposal_poses(scene, cand)  # (G + 1, 41, 3)
-    if filtered:
-        human = candidate_poses_to_global(scene.ego.rear_axle, scene.ego.timestamp_us, v2.human_trajectory[None])
-        poses = np.concatenate([poses, human], axis=0)
-    states = simulate(scene.initial_state, poses, config)
     history = None if v2.past_human is None else history_states(v2.past_human)
-    num_g = len(cand)
-    m = proposal_metrics_v2(scene, states[: num_g + 1], config, history)
+    # one metrics pass for all proposals (every metric is per proposal); the human is scored as NAVSIM scores
+    # it alone: without history (HC = 1) and, below, with EP normalised over itself
+    both = proposal_metrics_v2(scene, states, config, history)
+    m = both.take(slice(0, num_g + 1))
 
     mult = m.multiplier
     best = np.maximum(m.progress_raw[0] * mult[0], m.progress_raw[1:] * mult[1:])  # pair (reference, g)
@@ -323,7 +360,7 @@ def score_epdms(scene: Scene, candidates: np.ndarray, config: EPDMSConfig = EPDM
     final = {k: v.copy() for k, v in raw.items()}
     human_values, overridden = None, ()
     if filtered:
-        h = proposal_metrics_v2(scene, states[num_g + 1:], config, None)
+        h = replace(both.take(slice(num_g + 1, None)), hc=np.ones(1), hc_terms=np.ones((1, both.hc_terms.shape[1]), bool))
         h_ep = normalised_progress(h.progress_raw, h.multiplier, config.progress_distance_threshold)
         human_values = {k: float(v[0]) for k, v in _values(h, slice(None), h_ep).items()}
         final, overridden = human_penalty_filter(raw, human_values)
@@ -384,12 +421,18 @@ def add_extended_comfort(results: Sequence[EPDMSResult], config: EPDMSConfig = E
 
 
 def score_epdms_batch(items: Iterable[Scenario | tuple[Scene, np.ndarray]],
-                      config: EPDMSConfig = EPDMSConfig()) -> list[EPDMSResult]:
-    """EPDMS of many scenes, EC included: ``Scenario`` items (their stored candidate) or (scene, candidates)."""
-    results = []
-    for item in items:
-        results.append(score_epdms(*scene_and_candidates(item), config))
-    return add_extended_comfort(results, config)
+                      config: EPDMSConfig = EPDMSConfig(), batch: int = 64,
+                      extended_comfort: bool = True) -> list[EPDMSResult]:
+    """EPDMS of many scenes, EC included: ``Scenario`` items (their stored candidate) or (scene, candidates).
+
+    The proposals of up to ``batch`` consecutive scenes are rolled out together (one ``simulate`` call) and
+    their map indices and object tables built in bulk; the metrics are computed per scene. The rollout's
+    floating-point path depends on the batch size (``pdms.rollout``), so the last bits of a result depend on
+    which scenes were batched with it (values agree to about 1e-10). ``extended_comfort=False`` leaves EC NaN
+    (pair the results later with :func:`add_extended_comfort`)."""
+    pairs = [scene_and_candidates(item) for item in items]
+    results = [r for start in range(0, len(pairs), batch) for r in _score_scenes(pairs[start:start + batch], config)]
+    return add_extended_comfort(results, config) if extended_comfort else results
 
 
 def mean_row(rows: Sequence[dict]) -> dict:

@@ -11,7 +11,6 @@ Scenes are the small hand-built ones of ``pdms_scenes.py``, so this file needs n
 
 from __future__ import annotations
 
-import copy
 import gzip
 import json
 import math
