@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from pdms.cli import main
-from pdms.csv_io import read_results_csv
-from pdms.epdms_cli import log_chunks, write_epdms_csv
+from pdms.csv_io import read_results_csv, write_results_csv
+from pdms.epdms_cli import log_chunks
 from pdms.navsim_cache import cache_files
 from pdms.parallel import ScoreItem
 from pdms.results import EPDMS
@@ -82,7 +82,7 @@ def test_resume_of_a_partial_file_scores_the_rest_and_equals_one_run(folder, one
     # what an interrupted run may leave: tokens of both logs done, with gaps inside each log
     kept = [rows[i] for i in (0, 2, 3, TOKENS_PER_LOG + 1)]
     out = tmp_path / "resumed.csv"
-    write_epdms_csv(out, kept)
+    write_results_csv(out, kept, EPDMS)
     Path(f"{out}.run").write_text(Path(f"{one_process}.run").read_text())  # same inputs, same run record
     code = main(_args(folder, out, "--workers", "2"))
     captured = capsys.readouterr()
