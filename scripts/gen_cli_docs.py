@@ -34,6 +34,7 @@ SUMMARY = {
     "diffadapter-demo": "the README's demo: synthetic world, agent training, evaluation table",
     "diffadapter-tiny-backbone": "write the tiny offline Qwen3-VL backbone to a directory",
     "diffadapter-pretrain-vlm": "pretrain the mini driving-VLM on the synthetic world's questions and answers",
+    "diffadapter-paper-trends": "the paper's studies (ablation, interfaces, K, denoising steps, DiffGRPO) on the mini-VLM, report with intervals",
 }
 
 PREAMBLE = """\

@@ -27,7 +27,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, Optional, Sequence
+from typing import Any, Dict, Mapping, Optional, Sequence
 
 import torch
 
@@ -116,11 +116,12 @@ def write_world_stage(cfg: DemoConfig, data_root: Path) -> None:
           f"navtest {manifest['scenes']['navtest']} scenes")
 
 
-def agent_settings(cfg: DemoConfig, interface: str = "inside") -> dict:
-    """`DiffAdapterAgent` keyword arguments of the demo's agents."""
+def agent_settings(cfg: DemoConfig, interface: str = "inside", model: Optional[Mapping[str, Any]] = None) -> dict:
+    """`DiffAdapterAgent` keyword arguments of the demo's agents; `model` overrides `DiffAdapterConfig` fields (the
+    paper's ablation switches, scripts of the studies: `diffadapter_agent.paper_trends`)."""
     model = {"adapter_dim": cfg.adapter_dim, "history_mlp_ratio": cfg.history_mlp_ratio,
              "num_late_layers": cfg.num_late_layers, "ego_status_input": cfg.ego_status_input,
-             "interface": interface}
+             "interface": interface, **dict(model or {})}
     settings = {"seed": cfg.seed, "history_scale": cfg.history_scale, "model": model}
     if cfg.backbone != "tiny":
         model.update(adapter_heads=4, timestep_embed_dim=32)  # DiffAdapterConfig.tiny()'s, not the 8B paper's
@@ -128,15 +129,19 @@ def agent_settings(cfg: DemoConfig, interface: str = "inside") -> dict:
     return settings
 
 
-def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside") -> Path:
+def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside",
+                      exp_root: Optional[Path] = None, model: Optional[Mapping[str, Any]] = None) -> Path:
+    """Train one DiffAdapter agent with the demo's recipe into `run_dir` (resumes there); the feature cache lives
+    below `exp_root` (default: two levels above `run_dir`, the demo's `--out`)."""
     result = train(TrainConfig(
-        split="navtrain", data_root=str(data_root), exp_root=str(run_dir.parent.parent), out=str(run_dir),
+        split="navtrain", data_root=str(data_root),
+        exp_root=str(exp_root if exp_root is not None else run_dir.parent.parent), out=str(run_dir),
         val_fraction=cfg.val_fraction,
         max_steps=cfg.train_steps, batch_size=cfg.batch_size,
         global_batch=cfg.batch_size, lr=cfg.lr, min_lr=cfg.min_lr, warmup_steps=cfg.warmup_steps,
         val_every=max(cfg.train_steps // 5, 1), pdms_every=-1, save_every=max(cfg.train_steps // 3, 1),
         log_every=25, memo_condition=True, seed=cfg.seed, progress=cfg.progress,
-        agent=agent_settings(cfg, interface)))
+        agent=agent_settings(cfg, interface, model)))
     last = result.history[-1] if result.history else {}
     print(f"   {result.steps} steps, train loss {last.get('train_loss', float('nan')):.3f}, "
           + (f"val loss {last['val_loss']:.3f}" if "val_loss" in last else "no held-out logs")

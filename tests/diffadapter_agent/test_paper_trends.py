@@ -1,0 +1,108 @@
+"""`diffadapter-paper-trends`: the trend verdicts, and a micro study on the tiny backbone that completes, writes its
+report and JSON, and resumes without redoing finished runs."""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import pytest
+
+from diffadapter_agent import paper_trends as pt
+from diffadapter_agent.demo import DemoConfig
+
+
+@pytest.mark.parametrize("low, high, expected, logs, result", [
+    (-0.05, -0.01, "<", 30, pt.REPRODUCES),
+    (0.01, 0.05, "<", 30, pt.OPPOSITE),
+    (-0.02, 0.01, "<", 30, pt.UNRESOLVED),
+    (0.01, 0.05, ">", 30, pt.REPRODUCES),
+    (-0.05, -0.01, ">", 30, pt.OPPOSITE),
+    (0.0, 0.03, ">", 30, pt.UNRESOLVED),  # touching 0 is not beyond noise
+    (-0.01, 0.02, "=", 30, pt.CONSISTENT),
+    (0.01, 0.02, "=", 30, pt.DIFFERS),
+    (-0.05, -0.04, "<", 1, pt.UNRESOLVED),  # one log: the interval is a point, no verdict
+    (0.01, 0.01, "=", 1, pt.UNRESOLVED),
+])
+def test_verdict(low, high, expected, logs, result):
+    assert pt.verdict(low, high, expected, logs) == result
+
+
+@pytest.mark.parametrize("low, high, expected", [(0.1, -0.1, "<"), (float("nan"), 0.0, "<"), (-0.1, 0.1, "?")])
+def test_verdict_rejects_bad_input(low, high, expected):
+    with pytest.raises(ValueError):
+        pt.verdict(low, high, expected, 10)
+
+
+def test_verdict_sentences_say_the_outcome_plainly():
+    margin = {"mean": -0.05, "low": -0.08, "high": -0.02, "logs": 40, "scenes": 300}
+    assert pt.verdict_sentence("A", "B", "<", margin, pt.REPRODUCES).startswith("**reproduces**: A is below B")
+    assert "+2.0" in pt.verdict_sentence("A", "B", ">", {**margin, "mean": 0.02}, pt.UNRESOLVED)
+
+
+def test_paper_k_table_is_read_at_the_same_share_of_depth():
+    assert pt.paper_k_pdms(2 / 6) == pytest.approx(86.9)  # K = 12 of 36
+    assert pt.paper_k_pdms(1 / 6) == pytest.approx((73.0 + 84.1) / 2)  # K = 6: halfway between 4 and 8
+    assert pt.paper_k_pdms(4 / 6) is None  # K = 24: beyond the paper's table
+    k = pt.studies((1, 2, 3, 4, 5), 2, 6)["k_sweep"]
+    assert [c.run for c in k.comparisons] == ["k1", "k3", "k4", "k5"]
+    assert k.comparisons[0].paper_delta == pytest.approx((73.0 + 84.1) / 2 - 86.9)
+
+
+def test_the_full_budget_is_the_default_and_anything_less_is_labelled_reduced():
+    assert pt.is_full_budget(pt.TrendsConfig())
+    assert pt.is_full_budget(pt.TrendsConfig(out="elsewhere", report="x.md", threads=2))
+    assert not pt.is_full_budget(pt.TrendsConfig(seeds=(0,)))
+    assert not pt.is_full_budget(pt.TrendsConfig(demo=replace(pt.TrendsConfig().demo, train_steps=300)))
+
+
+def test_bad_options_fail_with_one_line(capsys, tmp_path):
+    for args, words in ((["--seeds", "0", "0"], "distinct"), (["--image-size", "big"], "--image-size"),
+                        (["--backbone", "tiny", "--k-values", "4"], "K <= 3")):
+        assert pt.main(["--out", str(tmp_path / "o"), "--report", str(tmp_path / "r.md"), *args]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("diffadapter-paper-trends: error:") and words in err and "\n" not in err
+    assert not (tmp_path / "r.md").exists()
+
+
+def _micro(tmp_path, **changes) -> pt.TrendsConfig:
+    demo = DemoConfig(backbone="tiny", scenes=14, image_width=160, image_height=90, train_steps=2, batch_size=4,
+                      warmup_steps=1, plots=0, progress=False)
+    cfg = pt.TrendsConfig(out=str(tmp_path / "work"), report=str(tmp_path / "docs" / "trends.md"), seeds=(3,),
+                          studies=("denoising", "diffgrpo"), demo=demo, rft_steps=1,
+                          rft_scenes_per_step=2, rft_group_size=2)
+    return replace(cfg, **changes)
+
+
+def test_micro_study_writes_the_report_and_a_rerun_resumes(tmp_path, monkeypatch):
+    cfg = _micro(tmp_path)
+    summary = pt.run_trends(cfg)
+    runs = tmp_path / "work" / "seed-3" / "runs"
+    made = ["diffgrpo", "full", "steps1", "steps10"]
+    assert sorted(p.name for p in runs.iterdir()) == made  # no .partial left
+    report = (tmp_path / "docs" / "trends.md").read_text()
+    assert "REDUCED" in report and "## Verdicts" in report and "1.92" in report and "90.3" in report
+    for name in cfg.studies:
+        assert (tmp_path / "docs" / f"trends-{name}.png").stat().st_size > 1000
+        assert f"trends-{name}.png" in report
+    saved = json.loads((tmp_path / "docs" / "trends.json").read_text())
+    assert saved == json.loads(json.dumps(summary))
+    one_step = saved["studies"]["denoising"]["comparisons"][0]
+    assert one_step["run"] == "steps1" and one_step["verdict"] == pt.UNRESOLVED  # one navtest log: no interval
+    assert one_step["margin"]["logs"] == 1 and one_step["margin"]["scenes"] == 7
+
+    # a run killed in the middle: its folder is back to .partial without a result; a rerun redoes only it
+    shutil.move(runs / "steps10", runs / "steps10.partial")
+    (runs / "steps10.partial" / "result.json").unlink()
+    calls = []
+    monkeypatch.setattr(pt, "train_agent_stage", lambda *a, **k: calls.append("train"))
+    monkeypatch.setattr(pt, "_rft", lambda *a, **k: calls.append("rft"))
+    evaluate = pt._evaluate
+    monkeypatch.setattr(pt, "_evaluate", lambda *a, **k: calls.append("eval") or evaluate(*a, **k))
+    again = pt.run_trends(cfg)
+    assert calls == ["eval"] and sorted(p.name for p in runs.iterdir()) == made
+    assert again["studies"]["denoising"] == summary["studies"]["denoising"]
+
+    # a finished run is never silently reused under another budget
+    with pytest.raises(ValueError, match="other settings"):
+        pt.run_trends(replace(cfg, demo=replace(cfg.demo, train_steps=3)))
