@@ -609,6 +609,9 @@ def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
     return "\n".join(lines)
 
 
+PLOT_FLOOR = 40.0  # [PDMS points] paper differences below -PLOT_FLOOR are drawn at it, with their value written
+
+
 def plot_study(study: dict, path: Path) -> Path:
     """Δ to the reference per comparison: ours (pooled 95 % interval, per-seed points) and the paper's."""
     import matplotlib
@@ -627,8 +630,11 @@ def plot_study(study: dict, path: Path) -> Path:
         ax.plot([x - 0.1] * len(c["per_seed_delta"]), c["per_seed_delta"], ".", color="tab:blue", alpha=0.4,
                 label="ours, per seed" if x == 0 else None)
         if c["paper_delta"] is not None:
-            ax.plot([x + 0.1], [max(c["paper_delta"], -40.0)], "D", color="tab:red",
-                    label="paper (clipped at -40)" if x == 0 else None)
+            shown = max(c["paper_delta"], -PLOT_FLOOR)  # 1 step's -85 would flatten every other point
+            ax.plot([x + 0.1], [shown], "D", color="tab:red", label="paper" if x == 0 else None)
+            if shown != c["paper_delta"]:
+                ax.annotate(f"paper {c['paper_delta']:+.1f}", (x + 0.1, shown), fontsize=7, color="tab:red",
+                            xytext=(4, 4), textcoords="offset points")
     ax.axhline(0.0, color="grey", lw=0.8)
     ax.set_xticks(xs)
     ax.set_xticklabels([f"{_label(study, c['run'])}\n− {_label(study, c['reference'])}" for c in comps], fontsize=7)
