@@ -557,10 +557,11 @@ def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
               f"seed S writes its own synthetic world (seed S, {d.scenes} scenes) and trains every run with seed S. "
               f"SFT: the demo's recipe (docs/demo.md), {d.train_steps} steps of {d.batch_size} scenes, lr {d.lr:g} -> "
               f"{d.min_lr:g}, K = {d.num_late_layers}, bottleneck {d.adapter_dim}, ego status as numbers into g_t. "
-              f"DiffGRPO: {cfg.rft_epochs} epoch(s)" + (f" (at most {cfg.rft_steps} steps)" if cfg.rft_steps else "")
-              + f" of {cfg.rft_scenes_per_step} scenes x G = {cfg.rft_group_size}, lr {cfg.rft_lr:g} -> "
-              f"{cfg.rft_min_lr:g}, DDIM chains eta 1 (scripts/rft_experiment.py's settings), with the camera. "
-              "Evaluation: `pdms-eval` on each world's navtest, deterministic 5-step x0 projection unless the row "
+              + ((f"DiffGRPO: {cfg.rft_epochs} epoch(s)" + (f" (at most {cfg.rft_steps} steps)" if cfg.rft_steps else "")
+                  + f" of {cfg.rft_scenes_per_step} scenes x G = {cfg.rft_group_size}, lr {cfg.rft_lr:g} -> "
+                  f"{cfg.rft_min_lr:g}, DDIM chains eta 1 (scripts/rft_experiment.py's settings), with the camera. ")
+                 if "diffgrpo" in cfg.studies else "")
+              + "Evaluation: `pdms-eval` on each world's navtest, deterministic 5-step x0 projection unless the row "
               "says otherwise.", "",
               "Δ is a run's PDMS minus its reference's on the same navtest scenes, pooled over the seeds' worlds, "
               "with a paired log-level bootstrap 95 % interval (`navsim_bridge.compare.pooled`; logs of different "
