@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from navsim_bridge.compare import Margin, pooled, read_scores, split_logs
+from navsim_bridge.compare import pooled, read_scores, split_logs
 
 from .demo import DemoConfig, resolve_backbone, train_agent_stage, write_world_stage
 
