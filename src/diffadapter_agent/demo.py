@@ -79,7 +79,9 @@ class DemoConfig:
     # share of navtrain logs held out for a validation loss; 0: the agent trains on all navtrain scenes, as the MLP
     val_fraction: float = 0.0
     mlp_epochs: int = 200
-    mlp_lr: float = 1e-3
+    # Adam lr of the ego-status MLP: 3e-4 trained it better than 1e-3 on both the demo's navtest and a fresh
+    # world's (docs/mini-vlm.md, "Is the MLP trained well?"); NAVSIM's own default is 1e-4 for 100 epochs
+    mlp_lr: float = 3e-4
     workers: int = 1  # pdms-eval worker processes
     plots: int = 2  # BEV pictures of the K best and K worst navtest scenes of the trained agent
     progress: Optional[bool] = None
@@ -154,8 +156,9 @@ def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
     x, y = ego_status_training_data("navtrain", str(data_root))
     agent = EgoStatusMLPAgent(lr=cfg.mlp_lr)
     losses = fit_ego_status_mlp(agent, x, y, epochs=cfg.mlp_epochs, batch_size=64, seed=cfg.seed)
-    agent.save(str(ckpt), meta={"split": "navtrain", "scenes": len(x), "epochs": cfg.mlp_epochs})
-    print(f"   {len(x)} scenes, {cfg.mlp_epochs} epochs, L1 {losses[0]:.3f} -> {losses[-1]:.3f}")
+    agent.save(str(ckpt), meta={"split": "navtrain", "scenes": len(x), "epochs": cfg.mlp_epochs,
+                                  "lr": cfg.mlp_lr})
+    print(f"   {len(x)} scenes, {cfg.mlp_epochs} epochs, lr {cfg.mlp_lr:g}, L1 {losses[0]:.3f} -> {losses[-1]:.3f}")
     return ckpt
 
 
