@@ -1,10 +1,11 @@
 """`diffadapter-demo`: the whole pipeline on the embedded default, on a CPU, in minutes.
 
 1. writes the synthetic world (OpenScene logs, rendered CAM_F0 JPEGs, nuPlan GPKG maps, navtrain / navtest);
-2. trains DiffAdapterVLA on the frozen mini driving-VLM (`diffadapter-pretrain-vlm`'s shipped model, pretrained
-   on a synthetic world of its own seed; K = 2 of its 6 layers) on synthetic navtrain with `diffadapter-train`'s
-   loop; the same model with the paper's final-cache interface (`interface="final_only"`: the adapters outside
-   the VLM, all reading its final layer); and NAVSIM's ego-status MLP baseline, all on the same scenes;
+2. trains DiffAdapterVLA on a frozen VLM (`--backbone`: the random toy Qwen3-VL by default, or `mini`, the
+   shipped mini driving-VLM that `diffadapter-pretrain-vlm` pretrained on a synthetic world of its own seed,
+   K = 2 of its 6 layers) on synthetic navtrain with `diffadapter-train`'s loop; with `mini` also the same model
+   with the paper's final-cache interface (`interface="final_only"`: the adapters outside the VLM, all reading
+   its final layer); and NAVSIM's ego-status MLP baseline, all on the same scenes;
 3. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
    velocity, the ego-status MLP, log replay and PDM-Closed;
 4. prints one PDMS table, the loss curve and the BEV pictures' paths.
