@@ -13,7 +13,8 @@ ids; then it calls the official ``pdm_score(metric_cache, candidate, future_samp
 the default ``PDMSimulator`` / ``PDMScorer`` (40 poses at 0.1 s), both built once, as ``run_pdm_score.py`` does.
 
 Build and score are timed per scene with ``time.process_time`` (one core: BLAS threads 1); each figure is the
-best of ``--repeat`` passes (the pass with the smallest total). A timing counts only where the official scores
+best of ``--repeat`` passes (the pass with the smallest build + score). The ``json.loads`` of each scenario line
+is timed too but reported apart, not counted in build + score (``pdms-score`` end to end does count its decoding). A timing counts only where the official scores
 equal ``scores.jsonl`` (nc, dac, ddc, ep, ttc, comfort, score within 1e-9); the match count is printed, and the
 exit status is 1 when any scene differs.
 """
@@ -156,29 +157,32 @@ def main(argv=None) -> int:
 
     try:
         with gzip.open(args.golden / "scenarios.jsonl.gz", "rt") as handle:
-            scenarios = [json.loads(line) for line in handle if line.strip()]
+            lines = [line for line in handle if line.strip()]
         with open(args.golden / "scores.jsonl") as handle:
             official = {row["token"]: row for row in map(json.loads, handle) if row.get("token")}
     except (OSError, ValueError) as error:
         print(f"bench_official_v11: cannot read the golden set in {args.golden}: {error}", file=sys.stderr)
         return 2
     if args.scenes is not None:
-        scenarios = scenarios[: args.scenes]
+        lines = lines[: args.scenes]
+    tokens = [json.loads(line)["token"] for line in lines]
 
     simulator = PDMSimulator(PROPOSAL_SAMPLING)
     scorer = PDMScorer(PROPOSAL_SAMPLING, PDMScorerConfig())
 
-    passes = []  # per pass: (build_s, score_s) per scene
+    passes = []  # per pass: (decode_s, build_s, score_s) per scene
     mismatched: dict[str, float] = {}
     for _ in range(max(1, args.repeat)):
         times = []
-        for scenario in scenarios:
+        for line in lines:
             start = time.process_time()
+            scenario = json.loads(line)
+            decoded = time.process_time()
             metric_cache, candidate = build_metric_cache(scenario)
             built = time.process_time()
             result = pdm_score(metric_cache, candidate, PROPOSAL_SAMPLING, simulator, scorer)
             scored = time.process_time()
-            times.append((built - start, scored - built))
+            times.append((decoded - start, built - decoded, scored - built))
             token = scenario["token"]
             ours = _results(result)
             diff = max(abs(float(ours[f]) - float(official[token][f])) for f in FIELDS)
@@ -186,24 +190,25 @@ def main(argv=None) -> int:
                 mismatched[token] = diff
         passes.append(np.array(times))
 
-    best = min(passes, key=lambda t: t.sum())
-    n = len(scenarios)
+    best = min(passes, key=lambda t: t[:, 1:].sum())  # by build + score
+    n = len(lines)
     matched = n - len(mismatched)
-    build_ms, score_ms = 1e3 * best[:, 0].mean(), 1e3 * best[:, 1].mean()
-    golden_build = 1e3 * np.mean([official[s["token"]]["build_time_s"] for s in scenarios])
-    golden_score = 1e3 * np.mean([official[s["token"]]["time_s"] for s in scenarios])
+    decode_ms, build_ms, score_ms = (1e3 * best[:, i].mean() for i in range(3))
+    golden_build = 1e3 * np.mean([official[t]["build_time_s"] for t in tokens])
+    golden_score = 1e3 * np.mean([official[t]["time_s"] for t in tokens])
     print(f"official NAVSIM v1.1 pdm_score, {n} golden scenes, best of {len(passes)} passes, CPU time, one core")
     print(f"  scores equal to scores.jsonl (<= {TOLERANCE:g}): {matched}/{n}")
     for token, diff in sorted(mismatched.items()):
         print(f"  MISMATCH {token}: max |diff| {diff:.3g}")
+    print(f"  (json.loads of the line, not counted below: {decode_ms:.3f} ms/scene)")
     print(f"  build  {build_ms:8.3f} ms/scene   (scores.jsonl build_time_s: {golden_build:.3f} ms)")
     print(f"  score  {score_ms:8.3f} ms/scene   (scores.jsonl time_s:       {golden_score:.3f} ms)")
-    print(f"  total  {build_ms + score_ms:8.3f} ms/scene   (scores.jsonl:              "
+    print(f"  build + score {build_ms + score_ms:8.3f} ms/scene   (scores.jsonl: "
           f"{golden_build + golden_score:.3f} ms)")
     if args.json is not None:
         args.json.write_text(json.dumps({
             "scenes": n, "passes": len(passes), "matched": matched, "mismatched": mismatched,
-            "build_ms_per_scene": build_ms, "score_ms_per_scene": score_ms,
+            "decode_ms_per_scene": decode_ms, "build_ms_per_scene": build_ms, "score_ms_per_scene": score_ms,
             "total_ms_per_scene": build_ms + score_ms,
             "golden_build_ms_per_scene": golden_build, "golden_score_ms_per_scene": golden_score}, indent=2) + "\n")
     return 0 if not mismatched else 1
