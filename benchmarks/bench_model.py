@@ -53,7 +53,7 @@ from diffadapter_agent.model.backbone.tiny import build_tiny_backbone
 from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone
 from diffadapter_agent.model.config import DiffAdapterConfig
 from diffadapter_agent.model.diffusion import NoiseSchedule, SamplerConfig, denoising_loss, sample
-from diffadapter_agent.model.vla import ConditionCache, DiffAdapterVLA
+from diffadapter_agent.model.vla import DiffAdapterVLA
 
 MID_VOCAB = 2048  # token rows of the mid backbone (text-only condition; the vocabulary size does not matter)
 
