@@ -1,6 +1,6 @@
 """Times the official NAVSIM v1.1 ``pdm_score()`` on the golden scenarios, on this machine, in this sitting.
 
-    PYTHONPATH=src /work/scratch/realnavsim/venv11/bin/python benchmarks/bench_official_v11.py \
+    PYTHONPATH=src $NAVSIM11_VENV/bin/python benchmarks/bench_official_v11.py \
         [--golden DIR] [--scenes N] [--repeat 3] [--json out.json]
 
 Runs only where the real NAVSIM v1.1 devkit and nuplan-devkit are importable (the scratch venv ``venv11``); the
@@ -61,7 +61,7 @@ try:
     from navsim.planning.simulation.planner.pdm_planner.utils.pdm_path import PDMPath
 except ImportError as _error:  # not the scratch venv with the official code
     print(f"bench_official_v11: official NAVSIM v1.1 / nuplan-devkit not importable ({_error}); "
-          "run it in /work/scratch/realnavsim/venv11", file=sys.stderr)
+          "run it with the Python of a venv holding NAVSIM v1.1 and nuplan-devkit v1.2", file=sys.stderr)
     sys.exit(2)
 
 DEFAULT_GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden" / "pdms-v1.1"

@@ -17,9 +17,9 @@ be read (damaged, another version) is ignored and rewritten. Writing is atomic (
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +27,7 @@ from typing import Sequence
 import numpy as np
 import shapely
 
+from .csv_io import atomic_write_bytes
 from .scenario import (EgoState, MapObject, Observation, Scenario, Scene, _gc_paused, _scenario_files,
                        file_scenarios)
 
@@ -135,18 +136,9 @@ def write_entry(entry: Path, items: Sequence[Scenario]) -> bool:
         candidate=np.array([np.zeros((8, 3)) if i.candidate is None else i.candidate for i in items],
                            dtype=np.float64).reshape(-1, 8, 3),
     )
-    entry.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{entry.name}.", suffix=".tmp", dir=entry.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, entry)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(entry, buffer.getvalue())
     return True
 
 
