@@ -1,11 +1,12 @@
 """`diffadapter-demo`: the whole pipeline on the embedded default, on a CPU, in minutes.
 
 1. writes the synthetic world (OpenScene logs, rendered CAM_F0 JPEGs, nuPlan GPKG maps, navtrain / navtest);
-2. trains DiffAdapterVLA on a frozen VLM (`--backbone`: the random toy Qwen3-VL by default, or `mini`, the
-   shipped mini driving-VLM that `diffadapter-pretrain-vlm` pretrained on a synthetic world of its own seed,
-   K = 2 of its 6 layers) on synthetic navtrain with `diffadapter-train`'s loop; with `mini` also the same model
-   with the paper's final-cache interface (`interface="final_only"`: the adapters outside the VLM, all reading
-   its final layer); and NAVSIM's ego-status MLP baseline, all on the same scenes;
+2. trains DiffAdapterVLA on a frozen VLM (`--backbone`: by default `mini`, the shipped mini driving-VLM that
+   `diffadapter-pretrain-vlm` pretrained on a synthetic world of its own seed, K = 2 of its 6 layers; `tiny`, the
+   randomly initialised toy Qwen3-VL of the unit tests; or a model directory) on synthetic navtrain with
+   `diffadapter-train`'s loop; on a pretrained VLM also the same model with the paper's final-cache interface
+   (`interface="final_only"`: the adapters outside the VLM, all reading its final layer), side by side in a
+   second process; and NAVSIM's ego-status MLP baseline, all on the same scenes;
 3. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
    velocity, the ego-status MLP, log replay and PDM-Closed;
 4. prints one PDMS table, the loss curve and the BEV pictures' paths.
@@ -15,8 +16,8 @@ training settings differ from the paper's on purpose (docs/demo.md): a tiny mode
 a learning rate of 2e-3 rather than 1e-5, a short warm-up, wider adapters than `DiffAdapterConfig.tiny()`
 (bottleneck 128), the frozen condition kept in memory (`--memo-condition`), which is exact and makes an
 epoch ~20x cheaper on a CPU, and the current ego status given to the history encoder as numbers
-(`ego_status_input=True`, an extension beyond the paper, docs/model.md): the randomly initialised toy VLM
-cannot read the speed from the prompt text. Like the MLP baseline, the agent trains on all navtrain scenes (no
+(`ego_status_input=True`, an extension beyond the paper, docs/model.md): neither the toy VLM nor the mini-VLM was
+taught to read the speed from the prompt text. Like the MLP baseline, the agent trains on all navtrain scenes (no
 logs held out for a validation loss).
 """
 from __future__ import annotations
@@ -24,8 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing as mp
+import os
+import signal
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence
@@ -35,6 +40,7 @@ import torch
 from navsim_bridge.compare import Margin, paired_log_bootstrap, read_scores, split_logs
 from navsim_bridge.evaluate import EvalConfig, evaluate, format_summary_table
 from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
+from pdms.parallel import die_with_parent
 
 from .agent.baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
 from .pretrain import shipped_model_dir
@@ -64,9 +70,9 @@ class DemoConfig:
     seed: int = 0
     image_width: int = 640  # [px] CAM_F0
     image_height: int = 360  # [px]
-    # "tiny" (random toy VLM, the measured default), "mini" (the shipped pretrained mini-VLM: not yet above the MLP,
-    # see docs/mini-vlm.md) or a model directory
-    backbone: str = "tiny"
+    # "mini" (the shipped mini driving-VLM, pretrained by this project on a world of its own; docs/mini-vlm.md),
+    # "tiny" (the randomly initialised toy VLM of the unit tests) or a model directory
+    backbone: str = "mini"
     train_steps: int = 1500  # optimizer steps of each DiffAdapter agent
     batch_size: int = 32
     lr: float = 2e-3
@@ -83,7 +89,9 @@ class DemoConfig:
     # Adam lr of the ego-status MLP: 3e-4 trained it better than 1e-3 on both the demo's navtest and a fresh
     # world's (docs/mini-vlm.md, "Is the MLP trained well?"); NAVSIM's own default is 1e-4 for 100 epochs
     mlp_lr: float = 3e-4
-    workers: int = 1  # pdms-eval worker processes
+    # processes: world writing, pdms-eval workers, and the two DiffAdapter trainings side by side (one torch thread
+    # each) on a pretrained backbone
+    workers: int = 2
     plots: int = 2  # BEV pictures of the K best and K worst navtest scenes of the trained agent
     progress: Optional[bool] = None
 
@@ -113,7 +121,7 @@ def write_world_stage(cfg: DemoConfig, data_root: Path) -> None:
               f"navtest {manifest['scenes']['navtest']} scenes")
         return
     manifest = write_world(data_root, WorldConfig(n_scenes=cfg.scenes, seed=cfg.seed,
-                                                  frames_per_log=cfg.frames_per_log,
+                                                  frames_per_log=cfg.frames_per_log, workers=cfg.workers,
                                                   frames=FrameOptions(cfg.image_width, cfg.image_height)))
     print(f"   wrote {manifest['n_logs']} logs to {data_root}: navtrain {manifest['scenes']['navtrain']} scenes, "
           f"navtest {manifest['scenes']['navtest']} scenes")
@@ -152,6 +160,33 @@ def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface
     if result.checkpoint is None:
         raise RuntimeError("training wrote no checkpoint")
     return run_dir
+
+
+def _training_process(parent_pid: int) -> None:
+    die_with_parent(parent_pid)  # a killed demo leaves no training behind
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the demo ends the pool, a rerun resumes the runs
+    torch.set_num_threads(1)
+
+
+def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str, Path]:
+    """The DiffAdapter agent and, on a pretrained backbone, the final-cache baseline (the same recipe, the adapters
+    outside the VLM). With `workers` >= 2 the two train side by side in two processes of one torch thread each:
+    on two cores that finishes both sooner than one after the other with two threads each (docs/demo.md). Each run
+    is reproducible from the seed however it is scheduled, and resumes in its folder."""
+    runs = {"diffadapter": ("inside", out / "runs" / "diffadapter")}
+    if cfg.backbone != "tiny":  # reading a random VLM from outside says nothing about interfaces
+        runs["final_cache"] = ("final_only", out / "runs" / "final-cache")
+    if len(runs) == 1 or cfg.workers < 2:
+        return {name: train_agent_stage(cfg, data_root, run, interface=interface)
+                for name, (interface, run) in runs.items()}
+    print("   training the DiffAdapter agent and the final-cache baseline side by side (progress: the agent's)",
+          flush=True)
+    quiet = DemoConfig(**{**asdict(cfg), "progress": False})
+    with ProcessPoolExecutor(len(runs), mp_context=mp.get_context("spawn"), initializer=_training_process,
+                             initargs=(os.getpid(),)) as pool:
+        futures = {name: pool.submit(train_agent_stage, cfg if name == "diffadapter" else quiet, data_root, run,
+                                     interface) for name, (interface, run) in runs.items()}
+        return {name: future.result() for name, future in futures.items()}
 
 
 def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
@@ -203,15 +238,11 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     t = _stage(f"1/4 synthetic world -> {data_root}")
     write_world_stage(cfg, data_root)
     _done(t)
-    t = _stage(f"2/4 training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain")
-    agent_run = train_agent_stage(cfg, data_root, out / "runs" / "diffadapter")
+    t = _stage(f"2/4 training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain"
+               + ("" if cfg.backbone == "tiny" else ", and the final-cache baseline (adapters outside the same VLM)"))
+    checkpoints = train_agents_stage(cfg, data_root, out)
+    agent_run = checkpoints["diffadapter"]
     _done(t)
-    checkpoints = {"diffadapter": agent_run}
-    if cfg.backbone != "tiny":  # reading a random VLM from outside says nothing about interfaces
-        t = _stage("2b/4 training the final-cache baseline (adapters outside the same frozen VLM)")
-        checkpoints["final_cache"] = train_agent_stage(cfg, data_root, out / "runs" / "final-cache",
-                                                       interface="final_only")
-        _done(t)
     t = _stage("3/4 training the ego-status MLP baseline on synthetic navtrain")
     mlp = train_mlp_stage(cfg, data_root, out / "runs" / "ego-status-mlp")
     _done(t)
@@ -245,14 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=d.scenes, help="scenes of the synthetic world (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="world and training seed (default: %(default)s)")
     p.add_argument("--backbone", default=d.backbone,
-                   help="frozen VLM: 'tiny' (the random toy VLM), 'mini' (the shipped pretrained mini driving-VLM, "
-                        "pretrained on a world of its own; adds the final-cache baseline) or a Hugging Face model directory "
+                   help="frozen VLM: 'mini' (the shipped mini driving-VLM, pretrained on a world of its own), 'tiny' "
+                        "(the randomly initialised toy VLM; no final-cache baseline) or a Hugging Face model directory "
                         "(default: %(default)s)")
     p.add_argument("--train-steps", type=int, default=d.train_steps,
                    help="optimizer steps of each DiffAdapter agent (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate of the tiny agent (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=d.workers, help="pdms-eval worker processes (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=d.workers, help="processes for the world, the evaluation and, on a pretrained backbone, the two trainings "
+                        "side by side (default: %(default)s)")
     p.add_argument("--plots", type=int, default=d.plots, help="BEV pictures of the K best/worst scenes (default: 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p

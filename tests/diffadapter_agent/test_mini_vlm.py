@@ -107,3 +107,29 @@ def test_demo_agents_on_the_mini_vlm_are_reproducible_from_the_seed(small_synth_
     a, b, c = weights(runs[0]), weights(runs[1]), weights(other)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_demo_trains_the_agent_and_the_final_cache_baseline_side_by_side(small_synth_world, tmp_path):
+    """On a pretrained backbone with two workers the demo trains both DiffAdapter runs in two processes; each
+    lands in its own folder with its own interface, and a rerun finds them finished and keeps them."""
+    from safetensors.torch import load_file
+
+    from diffadapter_agent.demo import DemoConfig, train_agents_stage
+
+    cfg = DemoConfig(out=str(tmp_path), backbone="mini", train_steps=2, batch_size=4, warmup_steps=1, workers=2,
+                     progress=False)
+    runs = train_agents_stage(cfg, small_synth_world, tmp_path)
+    assert set(runs) == {"diffadapter", "final_cache"}
+    interfaces = {name: json.loads(sorted(run.rglob("config.json"))[-1].read_text())["config"]["model"]["interface"]
+                  for name, run in runs.items()}
+    assert interfaces == {"diffadapter": "inside", "final_cache": "final_only"}
+
+    def weights(run: Path) -> dict:
+        return load_file(str(sorted(run.rglob("*.safetensors"))[-1]))
+
+    before = {name: weights(run) for name, run in runs.items()}
+    assert train_agents_stage(cfg, small_synth_world, tmp_path) == runs
+    for name, run in runs.items():
+        after = weights(run)
+        assert after.keys() == before[name].keys() and all(torch.equal(after[k], before[name][k]) for k in after)
