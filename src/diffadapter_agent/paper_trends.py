@@ -679,7 +679,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DiffGRPO scenes per step (default: %(default)s)")
     p.add_argument("--rft-group-size", type=int, default=t.rft_group_size,
                    help="DiffGRPO rollouts per scene (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=d.workers, help="pdms-eval worker processes (default: 1)")
+    p.add_argument("--workers", type=int, default=d.workers,
+                   help="world-writing and pdms-eval worker processes (default: %(default)s)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
