@@ -30,7 +30,6 @@ import os
 import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence
@@ -171,8 +170,8 @@ def _training_process(parent_pid: int) -> None:
 def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str, Path]:
     """The DiffAdapter agent and, on a pretrained backbone, the final-cache baseline (the same recipe, the adapters
     outside the VLM). With `workers` >= 2 the two train side by side in two processes of one torch thread each:
-    on two cores that finishes both sooner than one after the other with two threads each (docs/demo.md). Each run
-    is reproducible from the seed however it is scheduled, and resumes in its folder."""
+    on two cores that finishes both sooner than one after the other with two threads each (docs/demo.md). A failed
+    or interrupted run ends the other; each is reproducible from its seed and resumes in its folder."""
     runs = {"diffadapter": ("inside", out / "runs" / "diffadapter")}
     if cfg.backbone != "tiny":  # reading a random VLM from outside says nothing about interfaces
         runs["final_cache"] = ("final_only", out / "runs" / "final-cache")
@@ -182,11 +181,18 @@ def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str,
     print("   training the DiffAdapter agent and the final-cache baseline side by side (progress: the agent's)",
           flush=True)
     quiet = DemoConfig(**{**asdict(cfg), "progress": False})
-    with ProcessPoolExecutor(len(runs), mp_context=mp.get_context("spawn"), initializer=_training_process,
-                             initargs=(os.getpid(),)) as pool:
-        futures = {name: pool.submit(train_agent_stage, cfg if name == "diffadapter" else quiet, data_root, run,
-                                     interface) for name, (interface, run) in runs.items()}
-        return {name: future.result() for name, future in futures.items()}
+    pool = mp.get_context("spawn").Pool(len(runs), initializer=_training_process, initargs=(os.getpid(),))
+    try:
+        pending = {name: pool.apply_async(train_agent_stage, (cfg if name == "diffadapter" else quiet, data_root, run,
+                                                              interface)) for name, (interface, run) in runs.items()}
+        done = {name: result.get() for name, result in pending.items()}
+    except BaseException:  # Ctrl-C or a failed run: end the other training now (a rerun resumes both)
+        pool.terminate()
+        raise
+    finally:
+        pool.close()
+        pool.join()
+    return done
 
 
 def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:

@@ -133,3 +133,12 @@ def test_demo_trains_the_agent_and_the_final_cache_baseline_side_by_side(small_s
     for name, run in runs.items():
         after = weights(run)
         assert after.keys() == before[name].keys() and all(torch.equal(after[k], before[name][k]) for k in after)
+
+
+def test_a_failing_side_by_side_training_is_an_error_of_the_demo(small_synth_world, tmp_path):
+    from diffadapter_agent.demo import DemoConfig, train_agents_stage
+
+    cfg = DemoConfig(out=str(tmp_path), backbone=str(tmp_path / "no-such-model"), train_steps=2, batch_size=4,
+                     workers=2, progress=False)
+    with pytest.raises((OSError, ValueError)):
+        train_agents_stage(cfg, small_synth_world, tmp_path)
