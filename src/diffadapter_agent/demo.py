@@ -30,7 +30,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence
 
@@ -180,7 +180,7 @@ def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str,
                 for name, (interface, run) in runs.items()}
     print("   training the DiffAdapter agent and the final-cache baseline side by side (progress: the agent's)",
           flush=True)
-    quiet = DemoConfig(**{**asdict(cfg), "progress": False})
+    quiet = replace(cfg, progress=False)
     pool = mp.get_context("spawn").Pool(len(runs), initializer=_training_process, initargs=(os.getpid(),))
     try:
         pending = {name: pool.apply_async(train_agent_stage, (cfg if name == "diffadapter" else quiet, data_root, run,
