@@ -5,6 +5,8 @@ DiffAdapter agent (the reference, "full") and the studies' variants on its navtr
 evaluates every run on its navtest with `pdms-eval`, and writes a report (Markdown, PNG plots beside it and a
 JSON summary) with the paper's numbers beside ours:
 
+  baseline    the agent, the final-cache baseline (and DiffGRPO) against NAVSIM's ego-status MLP trained on the
+              same navtrain: not a paper table, the embedded default's goal (>= 5 PDMS above it, interval > 0)
   ablation    no DiffAdapter + no history encoder vs the full model            (paper 58.2 -> 86.9)
   interfaces  final-cache < late-layer conditions outside < inside the VLM     (paper 80.2 < 85.2 < 86.9)
   k_sweep     K late layers (reference: K = 2 of the mini-VLM's 6 layers, a third of its depth as the paper's
@@ -13,7 +15,8 @@ JSON summary) with the paper's numbers beside ours:
   diffgrpo    DiffGRPO from the full model (SFT), with the camera              (paper 88.3 -> 90.3)
 
 Differences to each study's reference are paired log-level bootstrap 95 % intervals (navsim_bridge.compare),
-pooled over the seeds' worlds; a trend "reproduces" when its interval excludes 0 in the paper's direction.
+pooled over the seeds' worlds; a trend "reproduces" when its interval excludes 0 in the paper's direction, and the
+goal over the MLP is "met" when the pooled margin is at least GOAL_MARGIN with its interval above 0.
 
 Every run is a step budget and reproducible from its seed. Each (seed, run) works in
 `<out>/seed-S/runs/<run>.partial/` and becomes `<out>/seed-S/runs/<run>/` by one rename when its evaluation is
@@ -36,9 +39,10 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from navsim_bridge.compare import pooled, read_scores, split_logs
 
-from .demo import DemoConfig, resolve_backbone, train_agent_stage, write_world_stage
+from .demo import DemoConfig, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
 
-STUDIES = ("ablation", "interfaces", "k_sweep", "denoising", "diffgrpo")
+STUDIES = ("baseline", "ablation", "interfaces", "k_sweep", "denoising", "diffgrpo")
+MLP = "ego_status_mlp"  # the baseline study's reference run
 REFERENCE = "full"  # the demo's agent: inside the VLM, K late layers, DiffAdapters + history encoder, 5 steps
 
 # verdicts of one comparison (see `verdict`)
@@ -52,7 +56,8 @@ REPRODUCES, OPPOSITE, UNRESOLVED, CONSISTENT, DIFFERS = ("reproduces", "opposite
 @dataclass(frozen=True)
 class Run:
     """One trained or evaluated variant (per seed). kind: "sft" (train + evaluate), "eval" (evaluate `source`'s
-    checkpoint with another sampler), "rft" (DiffGRPO from `source`'s checkpoint, then evaluate)."""
+    checkpoint with another sampler), "rft" (DiffGRPO from `source`'s checkpoint, then evaluate), "mlp" (NAVSIM's
+    ego-status MLP with the demo's recipe, then evaluate)."""
 
     name: str
     kind: str = "sft"
@@ -84,6 +89,7 @@ class Study:
     rows: Tuple[Row, ...]
     comparisons: Tuple[Comparison, ...]
     note: str = ""
+    goal: bool = False  # comparisons against a baseline judged by `goal_verdict`, not a paper trend
 
 
 PAPER_K = {4: 73.0, 8: 84.1, 12: 86.9, 16: 82.1, 20: 81.1}  # the paper's late-layer span table (of 36 layers)
@@ -106,8 +112,10 @@ def k_run(k: int, reference_k: int) -> str:
     return REFERENCE if k == reference_k else f"k{k}"
 
 
-def studies(k_values: Sequence[int], reference_k: int, depth: int) -> Dict[str, Study]:
-    """The five studies; the K sweep over `k_values` with the reference K (`reference_k` of `depth` layers)."""
+def studies(k_values: Sequence[int], reference_k: int, depth: int, names: Sequence[str] = STUDIES
+            ) -> Dict[str, Study]:
+    """The six studies; the K sweep over `k_values` with the reference K (`reference_k` of `depth` layers). The
+    baseline study holds the DiffGRPO run when `names` (the studies run) has it."""
     k_rows = tuple(Row(k_run(k, reference_k), f"K = {k} ({k / depth:.2f} of depth)", paper_k_pdms(k / depth))
                    for k in sorted(set(k_values) | {reference_k}))
     ref_paper = paper_k_pdms(reference_k / depth)
@@ -118,7 +126,21 @@ def studies(k_values: Sequence[int], reference_k: int, depth: int) -> Dict[str, 
 
     k_cmp = tuple(Comparison(k_run(k, reference_k), REFERENCE, "<", paper_delta(k))
                   for k in sorted(set(k_values)) if k != reference_k)
+    baseline_rows = (Row("final_cache", "final-cache condition only (outside)", 80.2),
+                     Row(REFERENCE, "DiffAdapterVLA, inside the late layers (full)", 86.9))
+    if "diffgrpo" in names:
+        baseline_rows += (Row("diffgrpo", "DiffAdapterVLA, SFT + DiffGRPO", 90.3),)
     return {
+        "baseline": Study(
+            "baseline", "Against the ego-status MLP (the embedded default's goal, not a paper table)",
+            "the main and interface tables for the DiffAdapterVLA rows; the paper has no ego-status MLP",
+            (Row(MLP, "ego-status MLP (NAVSIM's baseline)", None),) + baseline_rows,
+            tuple(Comparison(row.run, MLP, ">", None) for row in baseline_rows),
+            note=f"The goal (issue 12): at least {GOAL_MARGIN:g} PDMS above NAVSIM's ego-status MLP, pooled over "
+                 "the worlds, with the interval above 0. The MLP reads only the ego velocity, acceleration and "
+                 "driving command; it trains on the same navtrain with the demo's recipe (its epochs and lr, the "
+                 "seed's seed), as the DiffAdapter runs do.",
+            goal=True),
         "ablation": Study(
             "ablation", "No DiffAdapter and no history encoder vs the full model",
             "component ablation table, rows 1 and 4",
@@ -160,11 +182,14 @@ def studies(k_values: Sequence[int], reference_k: int, depth: int) -> Dict[str, 
 def runs_of(names: Sequence[str], k_values: Sequence[int], reference_k: int) -> Dict[str, Run]:
     """The runs the chosen studies need, in the order they are made (sources first)."""
     runs = {REFERENCE: Run(REFERENCE)}
+    if "baseline" in names:
+        runs[MLP] = Run(MLP, kind="mlp")
     if "denoising" in names:  # evaluations only: cheapest first
         runs["steps1"] = Run("steps1", kind="eval", sampler_steps=1, source=REFERENCE)
         runs["steps10"] = Run("steps10", kind="eval", sampler_steps=10, source=REFERENCE)
-    if "interfaces" in names:
+    if "interfaces" in names or "baseline" in names:
         runs["final_cache"] = Run("final_cache", model={"interface": "final_only"})
+    if "interfaces" in names:
         runs["outside_late"] = Run("outside_late", model={"interface": "outside_late"})
     if "ablation" in names:
         runs["no_adapter_history"] = Run("no_adapter_history", model={
@@ -181,6 +206,8 @@ def runs_of(names: Sequence[str], k_values: Sequence[int], reference_k: int) -> 
 # ------------------------------------------------------------------------------------------------ the verdict
 
 
+GOAL_MARGIN = 5.0  # [PDMS points] the goal over the ego-status MLP (issue 12)
+GOAL_MET, GOAL_SHORT, GOAL_NOT_ABOVE = "goal met", "above, short of the goal", "not above"
 MIN_LOGS = 2  # a bootstrap over fewer logs has no spread: no verdict beyond UNRESOLVED
 
 
@@ -205,6 +232,27 @@ def verdict(low: float, high: float, expected: str, logs: int) -> str:
     if sign * low < 0.0 and sign * high < 0.0:
         return OPPOSITE
     return UNRESOLVED
+
+
+def goal_verdict(mean: float, low: float, high: float, logs: int) -> str:
+    """The goal over a baseline from the pooled margin `mean` [low, high] (score units): GOAL_MET when the mean is
+    at least GOAL_MARGIN points and the interval lies above 0, GOAL_SHORT when only the interval does, else
+    GOAL_NOT_ABOVE (also with fewer than MIN_LOGS logs: no interval)."""
+    if not (math.isfinite(low) and math.isfinite(high) and math.isfinite(mean)) or not low <= mean <= high:
+        raise ValueError(f"not a margin: {mean} [{low}, {high}]")
+    if logs < MIN_LOGS or low <= 0.0:
+        return GOAL_NOT_ABOVE
+    return GOAL_MET if 100 * mean >= GOAL_MARGIN - 1e-9 else GOAL_SHORT
+
+
+def goal_sentence(label: str, reference: str, margin: Mapping[str, float], result: str) -> str:
+    interval = f"{100 * margin['mean']:+.1f} PDMS [{100 * margin['low']:+.1f}, {100 * margin['high']:+.1f}]"
+    if result == GOAL_MET:
+        return f"**goal met**: {label} is at least {GOAL_MARGIN:g} above {reference}, beyond noise ({interval})."
+    if result == GOAL_SHORT:
+        return (f"**above, short of the goal**: {label} is above {reference} beyond noise, by less than "
+                f"{GOAL_MARGIN:g} ({interval}).")
+    return f"**not above**: {label} is not above {reference} beyond noise; the interval holds 0 or less ({interval})."
 
 
 def verdict_sentence(label: str, reference: str, expected: str, margin: Mapping[str, float], result: str) -> str:
@@ -282,6 +330,8 @@ def run_settings(cfg: TrendsConfig, run: Run, seed: int) -> dict:
                         "warmup_steps": d.warmup_steps, "adapter_dim": d.adapter_dim, "K": d.num_late_layers,
                         "history_mlp_ratio": d.history_mlp_ratio, "history_scale": d.history_scale,
                         "ego_status_input": d.ego_status_input, "val_fraction": d.val_fraction}}
+    if run.kind == "mlp":
+        settings["mlp"] = {"epochs": d.mlp_epochs, "lr": d.mlp_lr}
     if run.kind == "rft":
         settings["rft"] = {"epochs": cfg.rft_epochs, "steps": cfg.rft_steps, "scenes_per_step": cfg.rft_scenes_per_step,
                            "group_size": cfg.rft_group_size, "lr": cfg.rft_lr, "min_lr": cfg.rft_min_lr}
@@ -295,11 +345,11 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def _evaluate(cfg: TrendsConfig, checkpoint: Path, data_root: Path, exp_root: Path, out: Path,
-              sampler_steps: Optional[int]) -> dict:
+              sampler_steps: Optional[int], agent: str = "diffadapter") -> dict:
     from navsim_bridge.evaluate import EvalConfig, evaluate
 
     kwargs = {"sampler": {"num_steps": sampler_steps}} if sampler_steps is not None else {}
-    result = evaluate(EvalConfig(split="navtest", agent="diffadapter", checkpoint=str(checkpoint),
+    result = evaluate(EvalConfig(split="navtest", agent=agent, checkpoint=str(checkpoint),
                                  agent_kwargs=kwargs, data_root=str(data_root), exp_root=str(exp_root),
                                  workers=cfg.demo.workers, out=str(out), progress=cfg.demo.progress))
     return {k: float(v) for k, v in result.summary.items() if isinstance(v, (int, float))}
@@ -372,11 +422,14 @@ def make_run(cfg: TrendsConfig, run: Run, seed: int, seed_dir: Path) -> dict:
             demo = replace(demo, num_late_layers=model.pop("num_late_layers"))
         train_agent_stage(demo, data_root, partial / "train", interface=interface, exp_root=seed_dir, model=model)
         checkpoint = partial / "train"
+    elif run.kind == "mlp":
+        checkpoint = train_mlp_stage(demo, data_root, partial / "train")
     elif run.kind == "eval":
         checkpoint = runs_dir / str(run.source) / "train"
     else:
         checkpoint = _rft(cfg, seed, runs_dir / str(run.source) / "train", data_root, seed_dir, partial / "rft")
-    summary = _evaluate(cfg, checkpoint, data_root, seed_dir, partial / "eval", run.sampler_steps)
+    summary = _evaluate(cfg, checkpoint, data_root, seed_dir, partial / "eval", run.sampler_steps,
+                        agent="ego_status_mlp" if run.kind == "mlp" else "diffadapter")
     result = {"run": run.name, "seed": seed, "settings": settings, "summary": summary,
               "checkpoint": os.path.relpath(checkpoint, partial) if run.kind != "eval" else
               os.path.relpath(checkpoint, runs_dir), "scores": "eval/scores.csv"}
@@ -451,7 +504,7 @@ def summarize(cfg: TrendsConfig, results: Mapping[int, Mapping[str, dict]], dept
     logs = {seed: split_logs(out / f"seed-{seed}" / "data", "navtest") for seed in cfg.seeds}
     scores = {seed: {name: read_scores(out / f"seed-{seed}" / "runs" / name / r["scores"])
                      for name, r in runs.items()} for seed, runs in results.items()}
-    all_studies = studies(cfg.k_values, cfg.reference_k, depth)
+    all_studies = studies(cfg.k_values, cfg.reference_k, depth, cfg.studies)
     report: Dict[str, Any] = {"config": _config_dict(cfg), "depth": depth, "studies": {}}
     for name in cfg.studies:
         study = all_studies[name]
@@ -465,11 +518,13 @@ def summarize(cfg: TrendsConfig, results: Mapping[int, Mapping[str, dict]], dept
             margin = pooled([(scores[s][c.run], scores[s][c.reference], logs[s]) for s in cfg.seeds])
             per_seed = [100 * (results[s][c.run]["summary"]["PDMS"] - results[s][c.reference]["summary"]["PDMS"])
                         for s in cfg.seeds]
+            judged = (goal_verdict(margin.mean, margin.low, margin.high, margin.logs) if study.goal
+                      else verdict(margin.low, margin.high, c.expected, margin.logs))
             comparisons.append({"run": c.run, "reference": c.reference, "expected": c.expected,
                                 "paper_delta": c.paper_delta, "margin": asdict(margin), "per_seed_delta": per_seed,
-                                "verdict": verdict(margin.low, margin.high, c.expected, margin.logs)})
+                                "verdict": judged})
         report["studies"][name] = {"title": study.title, "paper_source": study.paper_source, "note": study.note,
-                                   "rows": rows, "comparisons": comparisons}
+                                   "goal": study.goal, "rows": rows, "comparisons": comparisons}
     return report
 
 
@@ -567,7 +622,10 @@ def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
               "with a paired log-level bootstrap 95 % interval (`navsim_bridge.compare.pooled`; logs of different "
               "worlds are different logs). A trend **reproduces** when the interval excludes 0 in the paper's "
               "direction; for the paper's \"no difference\" (10 vs 5 steps) it is **consistent** when the interval "
-              "holds 0. The interval resamples navtest logs with each seed's trained runs fixed; "
+              "holds 0. "
+              + (f"Against the ego-status MLP (not a paper table) the goal is **met** when the pooled margin is at "
+                 f"least +{GOAL_MARGIN:g} with its interval above 0. " if "baseline" in cfg.studies else "")
+              + "The interval resamples navtest logs with each seed's trained runs fixed; "
               + ("with one seed it holds no training-seed variation at all, so it understates the noise."
                  if n == 1 else f"the per-seed Δ column shows the spread over the {n} training seeds."),
               "", "The paper's figures are NAVSIM navtest PDMS of the 8B backbone; ours are synthetic navtest PDMS "
@@ -575,15 +633,20 @@ def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
               "## Verdicts", ""]
     for name, study in summary["studies"].items():
         for c in study["comparisons"]:
-            lines.append(f"* {study['title'].split(':')[0]}: "
-                         + verdict_sentence(_label(study, c["run"]), _label(study, c["reference"]), c["expected"],
-                                            c["margin"], c["verdict"]))
+            label, reference = _label(study, c["run"]), _label(study, c["reference"])
+            lines.append(f"* {study['title'].split(':')[0].split(' (')[0]}: "
+                         + (goal_sentence(label, reference, c["margin"], c["verdict"]) if study.get("goal") else
+                            verdict_sentence(label, reference, c["expected"], c["margin"], c["verdict"])))
     counts = {}
     for study in summary["studies"].values():
+        if study.get("goal"):  # a goal, not one of the paper's trends
+            continue
         for c in study["comparisons"]:
             counts[c["verdict"]] = counts.get(c["verdict"], 0) + 1
-    lines += ["", "In all: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + f" of "
-              f"{sum(counts.values())} comparisons.", ""]
+    if counts:
+        lines += ["", "The paper's trends, in all: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+                  + f" of {sum(counts.values())} comparisons."]
+    lines += [""]
     for name, study in summary["studies"].items():
         lines += [f"## {study['title']}", "", f"Paper: {study['paper_source']}.", ""]
         lines += ["| run | paper PDMS | PDMS (mean) | per seed | NC | DAC | TTC | C | EP |",
@@ -637,6 +700,8 @@ def plot_study(study: dict, path: Path) -> Path:
                 ax.annotate(f"paper {c['paper_delta']:+.1f}", (x + 0.1, shown), fontsize=7, color="tab:red",
                             xytext=(4, 4), textcoords="offset points")
     ax.axhline(0.0, color="grey", lw=0.8)
+    if study.get("goal"):
+        ax.axhline(GOAL_MARGIN, color="tab:green", lw=0.8, ls="--", label=f"goal (+{GOAL_MARGIN:g})")
     ax.set_xticks(xs)
     ax.set_xticklabels([f"{_label(study, c['run'])}\n− {_label(study, c['reference'])}" for c in comps], fontsize=7)
     ax.set_ylabel("Δ PDMS (points)")

@@ -34,6 +34,33 @@ def test_verdict_rejects_bad_input(low, high, expected):
         pt.verdict(low, high, expected, 10)
 
 
+@pytest.mark.parametrize("mean, low, high, logs, result", [
+    (0.06, 0.01, 0.11, 100, pt.GOAL_MET),
+    (0.05, 0.001, 0.10, 100, pt.GOAL_MET),  # exactly +5 with the interval above 0
+    (0.03, 0.01, 0.05, 100, pt.GOAL_SHORT),
+    (0.07, -0.01, 0.15, 100, pt.GOAL_NOT_ABOVE),  # +7 on average, but within noise
+    (0.07, 0.0, 0.15, 100, pt.GOAL_NOT_ABOVE),  # touching 0 is not above
+    (-0.02, -0.05, 0.01, 100, pt.GOAL_NOT_ABOVE),
+    (0.07, 0.07, 0.07, 1, pt.GOAL_NOT_ABOVE),  # one log: no interval
+])
+def test_goal_verdict(mean, low, high, logs, result):
+    assert pt.goal_verdict(mean, low, high, logs) == result
+
+
+def test_goal_verdict_rejects_a_mean_outside_its_interval():
+    with pytest.raises(ValueError):
+        pt.goal_verdict(0.2, 0.0, 0.1, 10)
+
+
+def test_the_baseline_study_compares_every_diffadapter_row_to_the_mlp():
+    base = pt.studies((1, 2, 3), 2, 6, ("baseline", "diffgrpo"))["baseline"]
+    assert base.goal and [r.run for r in base.rows] == [pt.MLP, "final_cache", "full", "diffgrpo"]
+    assert all(c.reference == pt.MLP and c.expected == ">" for c in base.comparisons)
+    assert "diffgrpo" not in [r.run for r in pt.studies((1, 2, 3), 2, 6, ("baseline",))["baseline"].rows]
+    runs = pt.runs_of(("baseline",), (2,), 2)
+    assert list(runs) == ["full", pt.MLP, "final_cache"] and runs[pt.MLP].kind == "mlp"
+
+
 def test_verdict_sentences_say_the_outcome_plainly():
     margin = {"mean": -0.05, "low": -0.08, "high": -0.02, "logs": 40, "scenes": 300}
     assert pt.verdict_sentence("A", "B", "<", margin, pt.REPRODUCES).startswith("**reproduces**: A is below B")
@@ -106,3 +133,20 @@ def test_micro_study_writes_the_report_and_a_rerun_resumes(tmp_path, monkeypatch
     # a finished run is never silently reused under another budget
     with pytest.raises(ValueError, match="other settings"):
         pt.run_trends(replace(cfg, demo=replace(cfg.demo, train_steps=3)))
+
+
+def test_micro_baseline_study_trains_the_mlp_and_judges_the_goal(tmp_path):
+    cfg = _micro(tmp_path, studies=("baseline",))
+    summary = pt.run_trends(cfg)
+    runs = tmp_path / "work" / "seed-3" / "runs"
+    assert sorted(p.name for p in runs.iterdir()) == ["ego_status_mlp", "final_cache", "full"]
+    mlp = json.loads((runs / "ego_status_mlp" / "result.json").read_text())
+    assert mlp["settings"]["mlp"] == {"epochs": cfg.demo.mlp_epochs, "lr": cfg.demo.mlp_lr}
+    assert (runs / "ego_status_mlp" / mlp["checkpoint"] / "model.safetensors").is_file()
+    assert (runs / "ego_status_mlp" / "eval" / "scores.csv").is_file()
+    study = summary["studies"]["baseline"]
+    assert study["goal"] and [c["run"] for c in study["comparisons"]] == ["final_cache", "full"]
+    assert {c["verdict"] for c in study["comparisons"]} == {pt.GOAL_NOT_ABOVE}  # one navtest log: no interval
+    report = (tmp_path / "docs" / "trends.md").read_text()
+    assert "Against the ego-status MLP" in report and "**not above**" in report
+    assert "The paper's trends, in all" not in report  # the goal is not counted as a paper trend
