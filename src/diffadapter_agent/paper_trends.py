@@ -126,20 +126,20 @@ def studies(k_values: Sequence[int], reference_k: int, depth: int, names: Sequen
 
     k_cmp = tuple(Comparison(k_run(k, reference_k), REFERENCE, "<", paper_delta(k))
                   for k in sorted(set(k_values)) if k != reference_k)
-    baseline_rows = (Row("final_cache", "final-cache condition only (outside)", 80.2),
-                     Row(REFERENCE, "DiffAdapterVLA, inside the late layers (full)", 86.9))
+    baseline_rows = (Row("final_cache", "final-cache condition only (outside)", None),
+                     Row(REFERENCE, "DiffAdapterVLA, inside the late layers (full)", None))
     if "diffgrpo" in names:
-        baseline_rows += (Row("diffgrpo", "DiffAdapterVLA, SFT + DiffGRPO", 90.3),)
+        baseline_rows += (Row("diffgrpo", "DiffAdapterVLA, SFT + DiffGRPO", None),)
     return {
         "baseline": Study(
             "baseline", "Against the ego-status MLP (the embedded default's goal, not a paper table)",
-            "the main and interface tables for the DiffAdapterVLA rows; the paper has no ego-status MLP",
+            "none (the paper has no ego-status MLP; its rows are in the other studies)",
             (Row(MLP, "ego-status MLP (NAVSIM's baseline)", None),) + baseline_rows,
             tuple(Comparison(row.run, MLP, ">", None) for row in baseline_rows),
             note=f"The goal (issue 12): at least {GOAL_MARGIN:g} PDMS above NAVSIM's ego-status MLP, pooled over "
                  "the worlds, with the interval above 0. The MLP reads only the ego velocity, acceleration and "
-                 "driving command; it trains on the same navtrain with the demo's recipe (its epochs and lr, the "
-                 "seed's seed), as the DiffAdapter runs do.",
+                 "driving command; in each seed's world it trains on the same navtrain as the DiffAdapter runs, "
+                 "with the demo's MLP recipe (`DemoConfig.mlp_epochs`, `mlp_lr`) and the seed's seed.",
             goal=True),
         "ablation": Study(
             "ablation", "No DiffAdapter and no history encoder vs the full model",
