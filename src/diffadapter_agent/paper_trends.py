@@ -323,15 +323,15 @@ class TrendsConfig:
 def run_settings(cfg: TrendsConfig, run: Run, seed: int) -> dict:
     """What determines a run's result: a finished run made with other settings is an error, not reused."""
     d = cfg.demo
+    world = {"scenes": d.scenes, "frames_per_log": d.frames_per_log, "image": [d.image_width, d.image_height]}
+    if run.kind == "mlp":  # the ego-status MLP reads neither the backbone nor the SFT recipe
+        return {"seed": seed, "kind": run.kind, **world, "mlp": {"epochs": d.mlp_epochs, "lr": d.mlp_lr}}
     settings = {"seed": seed, "kind": run.kind, "model": dict(run.model), "sampler_steps": run.sampler_steps,
-                "source": run.source, "backbone": d.backbone, "scenes": d.scenes, "frames_per_log": d.frames_per_log,
-                "image": [d.image_width, d.image_height],
+                "source": run.source, "backbone": d.backbone, **world,
                 "sft": {"steps": d.train_steps, "batch_size": d.batch_size, "lr": d.lr, "min_lr": d.min_lr,
                         "warmup_steps": d.warmup_steps, "adapter_dim": d.adapter_dim, "K": d.num_late_layers,
                         "history_mlp_ratio": d.history_mlp_ratio, "history_scale": d.history_scale,
                         "ego_status_input": d.ego_status_input, "val_fraction": d.val_fraction}}
-    if run.kind == "mlp":
-        settings["mlp"] = {"epochs": d.mlp_epochs, "lr": d.mlp_lr}
     if run.kind == "rft":
         settings["rft"] = {"epochs": cfg.rft_epochs, "steps": cfg.rft_steps, "scenes_per_step": cfg.rft_scenes_per_step,
                            "group_size": cfg.rft_group_size, "lr": cfg.rft_lr, "min_lr": cfg.rft_min_lr}

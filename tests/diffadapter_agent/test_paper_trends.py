@@ -135,6 +135,17 @@ def test_micro_study_writes_the_report_and_a_rerun_resumes(tmp_path, monkeypatch
         pt.run_trends(replace(cfg, demo=replace(cfg.demo, train_steps=3)))
 
 
+def test_mlp_settings_ignore_the_sft_recipe_and_agent_settings_do_not(tmp_path):
+    cfg = _micro(tmp_path)
+    longer = replace(cfg, demo=replace(cfg.demo, train_steps=3, backbone="mini"))
+    mlp, agent = pt.Run(pt.MLP, kind="mlp"), pt.Run("full")
+    assert pt.run_settings(cfg, mlp, 3) == pt.run_settings(longer, mlp, 3)  # a finished MLP stays reusable
+    assert pt.run_settings(cfg, agent, 3) != pt.run_settings(longer, agent, 3)
+    bigger = replace(cfg, demo=replace(cfg.demo, scenes=20))
+    assert pt.run_settings(cfg, mlp, 3) != pt.run_settings(bigger, mlp, 3)  # another world: train it again
+    assert pt.run_settings(cfg, mlp, 3) != pt.run_settings(cfg, mlp, 4)
+
+
 def test_micro_baseline_study_trains_the_mlp_and_judges_the_goal(tmp_path):
     cfg = _micro(tmp_path, studies=("baseline",))
     summary = pt.run_trends(cfg)
