@@ -10,6 +10,8 @@ Definitions (all choices of this project; distances in metres, speeds in m/s, an
   the route takes from the ego's starting lane. ``s_ego`` is the rear axle's projection on it.
 * **road ahead**: the heading change of the route path over [s_ego, s_ego + 20] (near) and
   [s_ego + 20, s_ego + 50] (far); positive = to the left.
+* **route ahead** (numbers): the route path's poses at `ROUTE_AHEAD` metres of arc past ``s_ego``, in the ego's
+  rear-axle frame (x forward, y left, heading); a path that ends sooner holds its last pose.
 * **junction ahead**: the first lane connector of the route path that starts within `JUNCTION_RANGE` ahead
   (or the connector the ego is on: distance 0); its turn is the heading change along its baseline; it is
   signalised when the frame's ``traffic_lights`` list it, and then ``light_red`` is its ``is_red`` flag.
@@ -17,7 +19,8 @@ Definitions (all choices of this project; distances in metres, speeds in m/s, an
   ahead of the ego's front bumper and within `OBJECT_RANGE` (gap = arc length of its centre minus the front
   bumper minus half its length, floored at 0).
 * **lead vehicle**: the nearest vehicle in path; **closing** when the ego is faster than its speed along the path
-  by more than `CLOSING_SPEED`. **stopped object**: the nearest object in path (vehicle, bicycle or static
+  by more than `CLOSING_SPEED`; its **closing speed** is the ego's speed minus the lead's speed along the path
+  (negative when it pulls away). **stopped object**: the nearest object in path (vehicle, bicycle or static
   object) moving slower than `STOPPED_SPEED`.
 * **lanes**: the lanes of the starting lane's roadblock, ordered left to right by their lateral offset at the
   ego; 0 lanes when the ego is on a lane connector (inside a junction).
@@ -38,7 +41,7 @@ import numpy as np
 import shapely
 
 from pdms.config import CANDIDATE_SAMPLING, PACIFICA
-from pdms.se2 import normalize_angle
+from pdms.se2 import global_to_local, normalize_angle
 
 from .cache.centerline import Path, centerline_poses, starting_lane
 from .cache.drivable import build_drivable_map
@@ -57,6 +60,7 @@ JUNCTION_RANGE = 60.0  # [m] farthest junction entry reported
 NEAR_RANGE = 40.0  # [m] pedestrians / cyclists counted within this distance
 CAMERA_HALF_FOV = 0.556  # [rad] half the horizontal field of view of CAM_F0 (63.7 deg)
 CLOSING_SPEED = 1.0  # [m/s]
+ROUTE_AHEAD = (5.0, 10.0, 20.0, 30.0, 40.0)  # [m] arc lengths past the ego at which the route's poses are read
 STOPPED_SPEED = 0.5  # [m/s]
 SPEED_CHANGE = 1.5  # [m/s] over the 4 s horizon
 LANE_CHANGE_OFFSET = 1.75  # [m] half a lane
@@ -86,6 +90,9 @@ class SceneFacts:
     stopped_kind: str  # "vehicle" | "obstacle" | "" (none)
     longitudinal: str  # "keep speed" | "slow down" | "speed up" | "stop" | "wait"
     lateral: str  # "follow lane" | "turn left" | "turn right" | "change lane left" | "change lane right"
+    # (len(ROUTE_AHEAD), 3) route path poses (x [m], y [m], heading [rad]) in the ego frame; () when not read
+    route_ahead: tuple = ()
+    lead_closing_speed: float | None = None  # [m/s] ego speed - lead speed along the path; None: no lead
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -143,6 +150,8 @@ def scene_facts(window: SceneWindow, road: RoadMap) -> SceneFacts:
     speed = float(np.hypot(*np.asarray(frame["ego_dynamic_state"][:2], dtype=np.float64)))
     road_near = _heading_change(path, s_ego, s_ego + 20.0)
     road_far = _heading_change(path, s_ego + 20.0, s_ego + 50.0)
+    ahead = global_to_local(path.interpolate(s_ego + np.asarray(ROUTE_AHEAD)), rear_axle)  # (5, 3)
+    route_ahead = tuple(tuple(float(v) for v in pose) for pose in ahead)
 
     # junction: the first lane connector of the plan ending after the ego and starting within range
     lights = {str(lane_id): bool(red) for lane_id, red in frame.get("traffic_lights", [])}
@@ -162,7 +171,7 @@ def scene_facts(window: SceneWindow, road: RoadMap) -> SceneFacts:
 
     # objects
     objects = frame_objects_global(frame)
-    lead_gap, lead_closing, stopped_gap, stopped_kind = None, False, None, ""
+    lead_gap, lead_closing, lead_closing_speed, stopped_gap, stopped_kind = None, False, None, None, ""
     pedestrians = cyclists = 0
     if len(objects):
         s_obj, lat = _lateral(path, objects.poses[:, :2])
@@ -177,7 +186,8 @@ def scene_facts(window: SceneWindow, road: RoadMap) -> SceneFacts:
         if len(vehicles):
             i = vehicles[np.argmin(gaps[vehicles])]
             lead_gap = float(max(gaps[i], 0.0))
-            lead_closing = bool(speed - along[i] > CLOSING_SPEED)
+            lead_closing_speed = float(speed - along[i])
+            lead_closing = bool(lead_closing_speed > CLOSING_SPEED)
         still = np.flatnonzero(in_path & (moving < STOPPED_SPEED) & (names != "pedestrian"))
         if len(still):
             i = still[np.argmin(gaps[still])]
@@ -214,4 +224,4 @@ def scene_facts(window: SceneWindow, road: RoadMap) -> SceneFacts:
                       junction_turn=junction_turn, signalised=signalised, light_red=light_red,
                       num_lanes=num_lanes, ego_lane=ego_lane, pedestrians=pedestrians, cyclists=cyclists,
                       stopped_gap=stopped_gap, stopped_kind=stopped_kind, longitudinal=longitudinal,
-                      lateral=lateral)
+                      lateral=lateral, route_ahead=route_ahead, lead_closing_speed=lead_closing_speed)

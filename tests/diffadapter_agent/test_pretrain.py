@@ -3,6 +3,7 @@ directory loading through the real backbone path (`load_backbone`, as for Cosmos
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -10,7 +11,8 @@ import pytest
 import torch
 
 from diffadapter_agent.pretrain import qa
-from diffadapter_agent.pretrain.data import IGNORE, answer_masks, encode_batch, majority_answers, scene_records
+from diffadapter_agent.pretrain.data import (IGNORE, answer_masks, encode_batch, majority_answers, scene_records,
+                                             write_records)
 from diffadapter_agent.pretrain.model import MiniVLMConfig, build_processor
 from diffadapter_agent.pretrain.trainer import PretrainConfig, answer_accuracy, pretrain
 from navsim_bridge.facts import SceneFacts
@@ -61,6 +63,31 @@ def test_answers_of_hand_written_facts():
         assert answer in qa.answer_sets()[qtype]
 
 
+def test_numeric_answers_of_hand_written_facts():
+    route = ((5.0, 0.02, 0.004), (10.0, -0.04, -0.0001), (19.9, 0.61, 0.06), (29.6, 1.94, 0.134), (39.0, 4.06, 0.205))
+    f = _facts(lead_gap=18.44, lead_closing=True, lead_closing_speed=2.06, route_ahead=route)
+    assert qa.numeric_answers(f) == {
+        "route": "y +0.0, +0.0, +0.6, +1.9, +4.1 m; heading +0.00, +0.00, +0.06, +0.13, +0.20 rad.",  # -0.0 prints +0.0
+        "lead_numbers": "18.4 m, closing at +2.1 m/s.",
+    }
+    away = qa.numeric_answers(_facts(lead_gap=30.0, lead_closing_speed=-1.26, route_ahead=route))
+    assert away["lead_numbers"] == "30.0 m, closing at -1.3 m/s."
+    assert qa.numeric_answers(_facts(route_ahead=route))["lead_numbers"] == "None."
+    # the numeric set asks the binned questions, then the two numeric ones, then the meta-action
+    pairs = qa.frame_qa(f, questions="numeric")
+    assert [q for q, _ in pairs] == list(qa.QUESTION_TYPES[:-1]) + ["route", "lead_numbers", "action"]
+    assert dict(pairs)["lead"] == "Yes, 10 to 20 m ahead, closing in." and dict(pairs)["route"].startswith("y +0.0")
+    assert qa.frame_qa(f) == qa.frame_qa(f, questions="binned") and len(qa.frame_qa(f)) == len(qa.QUESTIONS)
+    with pytest.raises(ValueError, match="no route_ahead"):
+        qa.frame_qa(_facts(), questions="numeric")
+    with pytest.raises(ValueError, match="unknown question set"):
+        qa.frame_qa(f, questions="free")
+    # the shipped tokenizer's corpus is the binned one; the numeric corpus adds its questions and answer shapes
+    assert qa.corpus() == qa.corpus("binned")
+    numeric = qa.corpus("numeric")
+    assert numeric[:len(qa.corpus())] == qa.corpus() and qa.QUESTION_TEXT["route"] in numeric
+
+
 def test_labels_cover_exactly_the_answers():
     processor = build_processor(SMALL)
     tok = processor.tokenizer
@@ -82,6 +109,13 @@ def test_records_match_facts_and_resumed_training_matches_uninterrupted(small_sy
     records = scene_records(str(small_synth_world), "navtrain")
     assert records and all(len(r["qa"]) == len(qa.QUESTIONS) for r in records)
     assert all(ans in qa.answer_sets()[q] for r in records for q, ans in r["qa"])
+    numeric = scene_records(str(small_synth_world), "navtrain", questions="numeric")
+    assert [r["token"] for r in numeric] == [r["token"] for r in records]
+    for binned, num in zip(records, numeric):  # the same closed answers, and five route offsets and headings
+        answers = dict(num["qa"])
+        assert {q: answers[q] for q in qa.QUESTION_TYPES} == dict(binned["qa"])
+        assert len(re.findall(r"[+-]\d+\.\d+", answers["route"])) == 10
+        assert (answers["lead_numbers"] == "None.") == (dict(binned["qa"])["lead"] == "No.")
     cfg = PretrainConfig(steps=3, batch_size=2, save_every=2, warmup_steps=1)
     full = pretrain(records, tmp_path / "full", cfg, SMALL, progress=False)
     part = pretrain(records, tmp_path / "part", replace(cfg, steps=2), SMALL, progress=False)
@@ -126,3 +160,57 @@ def test_command_rejects_bad_input_with_one_line(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "c"), "--world", str(tmp_path / "nowhere")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("diffadapter-pretrain-vlm: error:") and err.count("\n") == 1
+    # an --out whose QA records are of another question set is refused, not mixed
+    out = tmp_path / "d"
+    out.mkdir()
+    write_records(out / "qa-navtrain.jsonl", [{"token": "t", "log_name": "l", "image": "x.png",
+                                               "qa": qa.frame_qa(_facts())}])
+    assert main(["--out", str(out), "--world", str(tmp_path), "--questions", "numeric"]) == 1
+    err = capsys.readouterr().err
+    assert "another question set" in err and err.count("\n") == 1
+
+
+class _Oracle:
+    """Stands in for the VLM: its next-token argmax is the true next token (or always `constant`)."""
+
+    def __init__(self, vocab: int, constant=None):
+        self.vocab, self.constant = vocab, constant
+
+    def eval(self):
+        return self
+
+    def __call__(self, input_ids, **_):
+        nxt = torch.roll(input_ids, -1, dims=1) if self.constant is None else torch.full_like(input_ids, self.constant)
+        return type("Out", (), {"logits": torch.nn.functional.one_hot(nxt, self.vocab).float()})()
+
+
+def test_numbers_are_read_back_and_compared_with_the_training_mean(tmp_path):
+    from PIL import Image
+
+    image = tmp_path / "cam.png"
+    Image.fromarray(np.zeros((90, 160, 3), np.uint8)).save(image)
+    route = lambda y: tuple((d, y * d / 40, 0.01 * d) for d in (5.0, 10.0, 20.0, 30.0, 40.0))  # noqa: E731
+    facts = [_facts(route_ahead=route(2.0), lead_gap=12.0, lead_closing=True, lead_closing_speed=3.0),
+             _facts(route_ahead=route(-2.0), lead_gap=30.0, lead_closing_speed=-1.0),
+             _facts(route_ahead=route(0.0))]
+    records = [{"token": f"t{i}", "log_name": "l", "image": str(image), "qa": qa.frame_qa(f, questions="numeric")}
+               for i, f in enumerate(facts)]
+    processor = build_processor(replace(SMALL, questions="numeric"))
+    vocab = len(processor.tokenizer)
+    table = answer_accuracy(_Oracle(vocab), processor, records)
+    assert list(table) == list(qa.QUESTION_SETS["numeric"]) and all(r["accuracy"] == 1.0 for r in table.values())
+    lead, road = table["lead_numbers"], table["route"]
+    assert lead["with_numbers"] == 2 and lead["readable"] == 1.0 and lead["mae"] == {"gap [m]": 0.0,
+                                                                                     "closing speed [m/s]": 0.0}
+    # the training mean of the gaps is 21 m, of the closing speeds 1 m/s: both answers are 9 m / 2 m/s away
+    assert lead["mean_mae"] == pytest.approx({"gap [m]": 9.0, "closing speed [m/s]": 2.0})
+    # lane centre offsets y * d / 40 of y = +2, -2, 0 around their mean 0, rounded to 0.1 m as the answers are
+    offsets = np.round([[y * d / 40 for d in (5, 10, 20, 30, 40)] for y in (2.0, -2.0, 0.0)], 1)
+    assert road["mean_mae"]["lane centre y [m]"] == pytest.approx(np.abs(offsets - offsets.mean(0)).mean())
+    assert road["mae"]["lane centre heading [rad]"] == 0.0 and road["readable"] == 1.0
+    # a model that only ever ends its turn gives no number back: unreadable, and no error is made up for it
+    end = processor.tokenizer.convert_tokens_to_ids("<|im_end|>")
+    silent = answer_accuracy(_Oracle(vocab, constant=end), processor, records)
+    assert silent["route"]["readable"] == 0.0 and np.isnan(silent["route"]["mae"]["lane centre y [m]"])
+    assert silent["lead_numbers"]["with_numbers"] == 2 and silent["route"]["accuracy"] == 0.0
+    assert qa.parse_numbers("route", "y +0.1 m.") is None and qa.parse_numbers("lead_numbers", "None.") == []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from navsim_bridge.facts import EGO_REAR_TO_FRONT, scene_facts
+from navsim_bridge.facts import EGO_REAR_TO_FRONT, ROUTE_AHEAD, scene_facts
 from navsim_bridge.scenes import SceneWindow
 
 
@@ -37,7 +37,15 @@ def test_junction_scene_with_lead_light_and_road_users(junction_map, frame_facto
     facts = scene_facts(_window(frame_factory, speeds, objects, lights=[(12, True), (11, False)]), junction_map)
     assert facts.speed == pytest.approx(8.0)
     assert facts.lead_gap == pytest.approx(20.0 - EGO_REAR_TO_FRONT - 2.25, abs=1e-6)
-    assert facts.lead_closing
+    assert facts.lead_closing and facts.lead_closing_speed == pytest.approx(8.0 - 2.0)
+    # the route runs straight along lane 1 (y = 0) until the connector at x = 100: 5, 10 and 20 m ahead lie on it
+    ahead = np.array(facts.route_ahead)
+    assert ahead.shape == (len(ROUTE_AHEAD), 3)
+    np.testing.assert_allclose(ahead[:3], [[5.0, 0.0, 0.0], [10.0, 0.0, 0.0], [20.0, 0.0, 0.0]], atol=1e-6)
+    # 40 m of arc: 30 m straight, then 10 m of the left quarter circle of radius 20 m (0.5 rad turned)
+    assert ahead[4, 2] == pytest.approx(0.5, abs=0.06)
+    assert ahead[4, 0] == pytest.approx(30.0 + 20.0 * np.sin(0.5), abs=0.3)
+    assert ahead[4, 1] == pytest.approx(20.0 * (1 - np.cos(0.5)), abs=0.3)
     assert facts.stopped_gap == pytest.approx(25.0 - EGO_REAR_TO_FRONT - 2.25, abs=1e-6)
     assert facts.stopped_kind == "vehicle"
     assert (facts.pedestrians, facts.cyclists) == (1, 1)
@@ -58,6 +66,7 @@ def test_green_light_turning_and_empty_road(junction_map, frame_factory):
     window = _window(frame_factory, speeds, lights=[(12, False)], x0=95.0)
     facts = scene_facts(window, junction_map)
     assert facts.lead_gap is None and facts.stopped_gap is None and not facts.lead_closing
+    assert facts.lead_closing_speed is None
     assert (facts.pedestrians, facts.cyclists) == (0, 0)
     assert facts.signalised and not facts.light_red
     assert facts.junction_gap == pytest.approx(5.0, abs=0.05)

@@ -10,7 +10,9 @@ Stages, each kept under ``--out`` and resumed when the command runs again:
    that ``--backbone PATH`` loads like Cosmos-Reason2-8B.
 
 5. ``eval-navtest.json``: teacher-forced answer accuracy per question type on the world's navtest (held-out
-   logs) next to the majority answer of the pretraining records.
+   logs) next to the majority answer of the pretraining records; for the numeric questions of
+   ``--questions numeric`` also the mean absolute error of the numbers read back, next to always answering the
+   pretraining records' mean.
 
 ``--eval-data-root ROOT`` measures the same on another root's ``--eval-split`` (e.g. the demo world's navtest)
 and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
@@ -34,6 +36,8 @@ from navsim_bridge.synth.scenario import SIGNAL_RULES
 
 from ..model.backbone.processor import load_processor
 from .data import read_records, scene_records, write_records
+from .model import MiniVLMConfig
+from .qa import QUESTION_SETS
 from .trainer import PretrainConfig, answer_accuracy, pretrain
 
 WORLD_SEED = 1000
@@ -55,10 +59,15 @@ def write_pretrain_world(root: Path, seed: int, scenes: int, workers: int = 1, s
     write_world(root, pretrain_world_config(seed, scenes, workers, signals=signals))
 
 
-def build_records(data_root: Path, splits: Sequence[str], path: Path) -> list:
+def build_records(data_root: Path, splits: Sequence[str], path: Path, questions: str = "binned") -> list:
+    wanted = list(QUESTION_SETS[questions])
     if path.is_file():
-        return read_records(path)
-    records = [rec for split in splits for rec in scene_records(str(data_root), split)]
+        records = read_records(path)
+        if records and [q for q, _ in records[0]["qa"]] != wanted:
+            raise ValueError(f"{path} holds the QA of another question set than --questions {questions}; "
+                             "use another --out")
+        return records
+    records = [rec for split in splits for rec in scene_records(str(data_root), split, questions)]
     write_records(path, records)
     return records
 
@@ -86,6 +95,14 @@ def format_accuracy(table: dict) -> str:
     for q, row in table.items():
         lines.append(f"{q:<12} {row['n']:>5} {100 * row['accuracy']:>8.1f}% {100 * row['majority']:>8.1f}%  "
                      f"{row['majority_answer']}")
+    numeric = [(q, row) for q, row in table.items() if "mae" in row]
+    if numeric:
+        lines += ["", f"{'numbers read back':<40} {'n':>5} {'readable':>9} {'mini-VLM MAE':>13} {'mean MAE':>9}",
+                  "-" * 80]
+        for q, row in numeric:
+            for name in row["mae"]:
+                lines.append(f"{q + ': ' + name:<40} {row['with_numbers']:>5} {100 * row['readable']:>8.1f}% "
+                             f"{row['mae'][name]:>13.3f} {row['mean_mae'][name]:>9.3f}")
     return "\n".join(lines)
 
 
@@ -100,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-scenes", type=int, default=WORLD_SCENES, help="scenes of the pretraining world (default: %(default)s)")
     p.add_argument("--world-signals", choices=SIGNAL_RULES, default=WORLD_SIGNALS,
                    help="signal rule of the pretraining world (default: %(default)s, the shipped run's)")
+    p.add_argument("--questions", choices=sorted(QUESTION_SETS), default="binned",
+                   help="QA set taught: binned (closed answers, the shipped run's) or numeric (adds the route's lane "
+                   "centre ahead and the lead's gap and closing speed as numbers) (default: %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="processes writing the world (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")
@@ -127,25 +147,26 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes, "
                   f"{args.world_signals} signals)", flush=True)
             write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers, args.world_signals)
-        records = build_records(root, ("navtrain",), out / "qa-navtrain.jsonl")
+        model_cfg = MiniVLMConfig(questions=args.questions)
+        records = build_records(root, ("navtrain",), out / "qa-navtrain.jsonl", args.questions)
         print(f"== {len(records)} QA records ({out / 'qa-navtrain.jsonl'})", flush=True)
         model_dir = out / "train" / "model"
         if not args.eval_only:
             world = None if args.world else {"seed": args.world_seed, "scenes": args.world_scenes,
                                              "frames_per_log": WORLD_FRAMES_PER_LOG, "signals": args.world_signals}
-            model_dir = pretrain(records, out / "train", cfg, progress=False if args.no_progress else None,
+            model_dir = pretrain(records, out / "train", cfg, model_cfg, progress=False if args.no_progress else None,
                                  meta={"world": world})
             checksum = directory_checksum(model_dir)
             (out / "train" / "model.sha256").write_text(checksum + "\n")
             print(f"== saved {model_dir} (sha256 of its files: {checksum})", flush=True)
         elif not (model_dir / "config.json").is_file():
             raise ValueError(f"--eval-only: no trained model in {model_dir}")
-        held_out = build_records(root, ("navtest",), out / "qa-navtest.jsonl")
+        held_out = build_records(root, ("navtest",), out / "qa-navtest.jsonl", args.questions)
         evaluations = [(out / "qa-navtest.jsonl", held_out, out / "eval-navtest.json")]
         if args.eval_data_root:
             other = Path(args.eval_data_root)
             path = out / f"qa-{other.name}-{args.eval_split}.jsonl"
-            evaluations.append((path, build_records(other, (args.eval_split,), path),
+            evaluations.append((path, build_records(other, (args.eval_split,), path, args.questions),
                                 out / f"eval-{other.name}-{args.eval_split}.json"))
         for source, eval_records, target in evaluations:
             table = evaluate_model(model_dir, eval_records, records, target)

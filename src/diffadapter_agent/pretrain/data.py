@@ -19,13 +19,14 @@ from navsim_bridge.facts import scene_facts
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import SceneLoader, load_split
 
-from .qa import QUESTION_TYPES, conversation, frame_qa
+from .qa import conversation, frame_qa
 
 IGNORE = -100  # label of tokens without loss
 
 
-def scene_records(data_root: str, split: str) -> List[dict]:
-    """Records of every scene of `split` below `data_root` (logs, maps and CAM_F0 file names)."""
+def scene_records(data_root: str, split: str, questions: str = "binned") -> List[dict]:
+    """Records of every scene of `split` below `data_root` (logs, maps and CAM_F0 file names), with the QA of the
+    question set `questions` (`qa.QUESTION_SETS`)."""
     paths = resolve_paths(data_root=data_root)
     split_info = load_split(split, paths.data_root, paths.devkit_root)
     loader = SceneLoader.for_split_name(split, paths)
@@ -37,7 +38,7 @@ def scene_records(data_root: str, split: str) -> List[dict]:
         facts = scene_facts(window, load_road_map(maps_root, window.map_name))
         image = sensor_dir / window.current_frame["cams"]["CAM_F0"]["data_path"]
         out.append({"token": token, "log_name": window.log_name, "image": str(image),
-                    "qa": [list(pair) for pair in frame_qa(facts)]})
+                    "qa": [list(pair) for pair in frame_qa(facts, questions=questions)]})
     return out
 
 
@@ -110,8 +111,9 @@ def encode_batch(records: Sequence[dict], processor) -> Dict[str, torch.Tensor]:
 
 def majority_answers(records: Sequence[dict]) -> Dict[str, str]:
     """The most frequent answer per question type (ties: alphabetical first)."""
-    counts: Dict[str, Dict[str, int]] = {q: {} for q in QUESTION_TYPES}
+    counts: Dict[str, Dict[str, int]] = {}
     for rec in records:
         for qtype, answer in rec["qa"]:
+            counts.setdefault(qtype, {})
             counts[qtype][answer] = counts[qtype].get(answer, 0) + 1
     return {q: sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[0][0] for q, c in counts.items() if c}

@@ -22,7 +22,7 @@ from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLIm
 from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
 from diffadapter_agent.model.backbone.tiny import _CORPUS, CHAT_TEMPLATE, SPECIAL_TOKENS, _special_ids
 
-from .qa import corpus
+from .qa import QUESTION_SETS, corpus
 
 
 @dataclass(frozen=True)
@@ -43,12 +43,15 @@ class MiniVLMConfig:
     position_grid: int = 576  # learned ViT position embeddings (24 x 24, bilinearly resampled)
     min_pixels: int = 4096  # [px]
     max_pixels: int = 76800  # [px] 640x360 -> 352x192 (66 image tokens)
+    questions: str = "binned"  # the QA set (`qa.QUESTION_SETS`) whose text the tokenizer is trained on
 
     def __post_init__(self) -> None:
         if 2 * sum(self.mrope_section) != self.head_dim:
             raise ValueError(f"mrope_section {self.mrope_section} must sum to head_dim / 2 ({self.head_dim // 2})")
         if self.num_layers < 2:
             raise ValueError("num_layers must be >= 2")
+        if self.questions not in QUESTION_SETS:
+            raise ValueError(f"questions must be one of {sorted(QUESTION_SETS)}, got {self.questions!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,7 +63,7 @@ def build_tokenizer(cfg: MiniVLMConfig) -> PreTrainedTokenizerFast:
     tok.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(vocab_size=cfg.vocab_size, special_tokens=list(SPECIAL_TOKENS),
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
-    tok.train_from_iterator(list(corpus()) * 4 + list(_CORPUS) * 4, trainer)
+    tok.train_from_iterator(list(corpus(cfg.questions)) * 4 + list(_CORPUS) * 4, trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>")
     fast.chat_template = CHAT_TEMPLATE
     return fast

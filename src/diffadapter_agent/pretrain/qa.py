@@ -6,12 +6,17 @@ next is asked, so later answers (the meta-action) can lean on earlier ones. The 
 before the image are the planner's (`backbone.prompt`), so the image tokens' hidden states in the frozen VLM
 are the same whether it is asked these questions or asked to plan.
 
-Every answer is one of a small closed set (`ANSWER_SETS`), so accuracy is exact match per question type.
+Every answer of the shipped question set ("binned", `QUESTIONS`) is one of a small closed set (`answer_sets`),
+so accuracy is exact match per question type. The "numeric" set (`QUESTION_SETS`) adds two open questions whose
+answers are numbers about the frame, what a planner reads (docs/mini-vlm.md: given the route's poses ahead and the
+lead's gap and closing speed as inputs, the agent is 11.6 PDMS above the ego-status MLP): where the route's lane centre lies ahead, and the lead vehicle's
+gap and closing speed. They are asked before the meta-action, so the chain of causation runs through them.
 """
 from __future__ import annotations
 
 import itertools
 import math
+import re
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
@@ -30,6 +35,18 @@ QUESTIONS: Tuple[Tuple[str, str], ...] = (
     ("action", "What should you do next?"),
 )
 QUESTION_TYPES = tuple(q for q, _ in QUESTIONS)
+# open questions: their answers are numbers (`numeric_answers`), not one of a closed set
+NUMERIC_QUESTIONS: Tuple[Tuple[str, str], ...] = (
+    ("route", "Where is your lane's centre 5, 10, 20, 30 and 40 m ahead along your route?"),
+    ("lead_numbers", "How far ahead is the vehicle in your lane, and how fast are you closing in on it?"),
+)
+NUMERIC_TYPES = tuple(q for q, _ in NUMERIC_QUESTIONS)
+QUESTION_TEXT: Dict[str, str] = dict(QUESTIONS + NUMERIC_QUESTIONS)
+# question set -> question types in the order asked ("binned" is the shipped mini-VLM's)
+QUESTION_SETS: Dict[str, Tuple[str, ...]] = {
+    "binned": QUESTION_TYPES,
+    "numeric": QUESTION_TYPES[:-1] + NUMERIC_TYPES + QUESTION_TYPES[-1:],
+}
 
 GAP_BINS = ((10.0, "under 10 m"), (20.0, "10 to 20 m"), (40.0, "20 to 40 m"), (math.inf, "40 to 60 m"))
 JUNCTION_BINS = ((20.0, "under 20 m"), (40.0, "20 to 40 m"), (math.inf, "40 to 60 m"))
@@ -93,6 +110,47 @@ def answers(facts) -> Dict[str, str]:
     return out
 
 
+def _signed(value: float, digits: int) -> str:
+    return f"{round(float(value), digits) + 0.0:+.{digits}f}"  # + 0.0: -0.0 prints as +0.0
+
+
+def numeric_answers(facts) -> Dict[str, str]:
+    """Answers of `NUMERIC_QUESTIONS` from a `SceneFacts` with `route_ahead` (ego frame, + left):
+
+    route: "y +0.0, +0.1, +0.6, +1.9, +4.1 m; heading +0.00, +0.02, +0.06, +0.13, +0.21 rad." (lateral offset of
+    the route's lane centre and its heading at `navsim_bridge.facts.ROUTE_AHEAD`); lead_numbers: "None." or
+    "18.4 m, closing at +2.1 m/s." (negative: pulling away)."""
+    if len(facts.route_ahead) == 0:
+        raise ValueError(f"scene {facts.token}: the facts hold no route_ahead; numeric answers need it")
+    ys = ", ".join(_signed(pose[1], 1) for pose in facts.route_ahead)
+    headings = ", ".join(_signed(pose[2], 2) for pose in facts.route_ahead)
+    out = {"route": f"y {ys} m; heading {headings} rad."}
+    if facts.lead_gap is None:
+        out["lead_numbers"] = "None."
+    else:
+        speed = 0.0 if facts.lead_closing_speed is None else facts.lead_closing_speed
+        out["lead_numbers"] = f"{facts.lead_gap:.1f} m, closing at {_signed(speed, 1)} m/s."
+    return out
+
+
+# the numbers of each numeric answer, in order, with their units: what `parse_numbers` returns and the
+# evaluation's mean absolute error is reported per group of
+NUMERIC_FIELDS: Dict[str, Tuple[Tuple[str, int], ...]] = {
+    "route": (("lane centre y [m]", 5), ("lane centre heading [rad]", 5)),
+    "lead_numbers": (("gap [m]", 1), ("closing speed [m/s]", 1)),
+}
+_NUMBER = re.compile(r"[+-]?\d+(?:\.\d+)?")
+
+
+def parse_numbers(qtype: str, text: str) -> Optional[List[float]]:
+    """The numbers of a numeric answer in `NUMERIC_FIELDS` order; [] for "None." (no lead vehicle); None when
+    the text does not hold exactly that many numbers (an unreadable answer)."""
+    if qtype == "lead_numbers" and text.strip() == "None.":
+        return []
+    values = [float(v) for v in _NUMBER.findall(text)]
+    return values if len(values) == sum(n for _, n in NUMERIC_FIELDS[qtype]) else None
+
+
 def answer_sets() -> Dict[str, List[str]]:
     """Every answer each question can get (for the tokenizer corpus and the docs)."""
     gaps = [label for _, label in GAP_BINS]
@@ -119,11 +177,10 @@ def conversation(qa: Sequence[Tuple[str, str]]) -> Tuple[str, List[Tuple[int, in
     (answer text plus its closing ``<|im_end|>``: what the loss is taken on)."""
     text = f"<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n<|im_start|>user\nFront camera: {IMAGE_PLACEHOLDER}\n"
     spans = []
-    texts = dict(QUESTIONS)
     for i, (qtype, answer) in enumerate(qa):
         if i:
             text += "<|im_start|>user\n"
-        text += f"{texts[qtype]}<|im_end|>\n<|im_start|>assistant\n"
+        text += f"{QUESTION_TEXT[qtype]}<|im_end|>\n<|im_start|>assistant\n"
         start = len(text)
         text += f"{answer}<|im_end|>"
         spans.append((start, len(text), qtype))
@@ -131,15 +188,27 @@ def conversation(qa: Sequence[Tuple[str, str]]) -> Tuple[str, List[Tuple[int, in
     return text, spans
 
 
-def frame_qa(facts, types: Optional[Sequence[str]] = None) -> List[Tuple[str, str]]:
-    """[(question type, answer)] of one frame, in `QUESTIONS` order (optionally only `types`)."""
+def frame_qa(facts, types: Optional[Sequence[str]] = None, questions: str = "binned") -> List[Tuple[str, str]]:
+    """[(question type, answer)] of one frame, in the order of the question set (optionally only `types`)."""
+    if questions not in QUESTION_SETS:
+        raise ValueError(f"unknown question set {questions!r}; choose one of {sorted(QUESTION_SETS)}")
+    order = QUESTION_SETS[questions]
     ans = answers(facts)
-    return [(q, ans[q]) for q in QUESTION_TYPES if types is None or q in types]
+    if any(q in NUMERIC_TYPES for q in order):
+        ans.update(numeric_answers(facts))
+    return [(q, ans[q]) for q in order if types is None or q in types]
 
 
-def corpus() -> List[str]:
-    """Text the mini-VLM's tokenizer is trained on: every question, every answer, and planner prompts."""
+def corpus(questions: str = "binned") -> List[str]:
+    """Text the mini-VLM's tokenizer is trained on: every question and closed answer (the "binned" corpus is the
+    shipped tokenizer's), plus, for the "numeric" set, its questions and the shape of its answers."""
+    if questions not in QUESTION_SETS:
+        raise ValueError(f"unknown question set {questions!r}; choose one of {sorted(QUESTION_SETS)}")
     lines = [q for _, q in QUESTIONS]
     for values in answer_sets().values():
         lines.extend(values)
+    if questions != "binned":
+        lines.extend(q for _, q in NUMERIC_QUESTIONS)
+        lines.extend(["y +0.0, -0.1, +1.2, -3.4, +5.6 m; heading +0.00, -0.07, +0.18, -0.29, +1.39 rad.",
+                      "None.", "12.3 m, closing at +4.5 m/s.", "67.8 m, closing at -9.0 m/s."])
     return lines

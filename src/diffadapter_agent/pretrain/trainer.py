@@ -15,14 +15,14 @@ import os
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
 
 from .data import encode_batch, majority_answers
 from .model import MiniVLMConfig, build_mini_vlm
-from .qa import QUESTION_TYPES
+from .qa import NUMERIC_FIELDS, parse_numbers
 
 
 @dataclass(frozen=True)
@@ -164,14 +164,25 @@ def save_model(model, processor, directory: Path) -> Path:
 
 @torch.no_grad()
 def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int = 16,
-                    train_records: Optional[Sequence[dict]] = None) -> Dict[str, Dict[str, float]]:
+                    train_records: Optional[Sequence[dict]] = None) -> Dict[str, Dict[str, Any]]:
     """Teacher-forced exact-match accuracy per question type: an answer counts as right when the model's
     next-token argmax equals every token of it (given the image, the earlier questions and the true earlier
     answers). Beside it, the accuracy of always giving the majority answer of `train_records` (default: of
-    `records` themselves, an upper bound for that baseline)."""
+    `records` themselves, an upper bound for that baseline).
+
+    Numeric questions (`qa.NUMERIC_FIELDS`) also get their numbers read back: the argmax tokens over the answer
+    (each predicted after the true tokens before it) are decoded and parsed, and the mean absolute error per
+    group of numbers is given beside that of always answering the training records' mean (`mae`, `mean_mae`);
+    `readable` is the share of answers with numbers whose prediction parses to as many numbers."""
     model.eval()
-    hits = {q: 0 for q in QUESTION_TYPES}
-    totals = {q: 0 for q in QUESTION_TYPES}
+    types = list(dict.fromkeys(q for rec in records for q, _ in rec["qa"]))  # in the order asked
+    hits = {q: 0 for q in types}
+    totals = {q: 0 for q in types}
+    numeric = [q for q in types if q in NUMERIC_FIELDS]
+    errors: Dict[str, List[List[float]]] = {q: [] for q in numeric}  # per answer with numbers: |pred - true|
+    truths: Dict[str, List[List[float]]] = {q: [] for q in numeric}
+    unreadable = {q: 0 for q in numeric}
+    tokenizer = processor.tokenizer
     for i in range(0, len(records), batch_size):
         batch = list(records[i:i + batch_size])
         enc = encode_batch(batch, processor)
@@ -180,15 +191,42 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
         pred = logits[:, :-1].argmax(-1)
         target, idx = labels[:, 1:], which[:, 1:]
         for b, rec in enumerate(batch):
-            for k, (qtype, _) in enumerate(rec["qa"]):
+            for k, (qtype, answer) in enumerate(rec["qa"]):
                 sel = idx[b] == k
                 hits[qtype] += int(bool((pred[b][sel] == target[b][sel]).all()))
                 totals[qtype] += 1
-    majority = majority_answers(train_records if train_records is not None else records)
-    base = {q: 0 for q in QUESTION_TYPES}
+                if qtype in errors:
+                    true = parse_numbers(qtype, answer)
+                    if not true:  # "None.": no numbers to compare
+                        continue
+                    got = parse_numbers(qtype, tokenizer.decode(pred[b][sel], skip_special_tokens=True))
+                    truths[qtype].append(true)
+                    if not got:
+                        unreadable[qtype] += 1
+                    else:
+                        errors[qtype].append([abs(a - t) for a, t in zip(got, true)])
+    source = train_records if train_records is not None else records
+    majority = majority_answers(source)
+    base = {q: 0 for q in types}
     for rec in records:
         for qtype, answer in rec["qa"]:
             base[qtype] += int(majority.get(qtype) == answer)
-    return {q: {"n": totals[q], "accuracy": hits[q] / totals[q] if totals[q] else float("nan"),
-                "majority": base[q] / totals[q] if totals[q] else float("nan"),
-                "majority_answer": majority.get(q, "")} for q in QUESTION_TYPES}
+    table: Dict[str, Dict[str, Any]] = {
+        q: {"n": totals[q], "accuracy": hits[q] / totals[q] if totals[q] else float("nan"),
+            "majority": base[q] / totals[q] if totals[q] else float("nan"),
+            "majority_answer": majority.get(q, "")} for q in types}
+    for q in numeric:
+        train_values = [v for rec in source for t, a in rec["qa"] if t == q for v in [parse_numbers(q, a)] if v]
+        mean = np.mean(train_values, axis=0) if train_values else None
+        row = table[q]
+        row["with_numbers"] = len(truths[q])
+        row["readable"] = len(errors[q]) / len(truths[q]) if truths[q] else float("nan")
+        row["mae"], row["mean_mae"] = {}, {}
+        err = np.array(errors[q]) if errors[q] else None
+        ref = np.abs(np.array(truths[q]) - mean) if truths[q] and mean is not None else None
+        col = 0
+        for name, count in NUMERIC_FIELDS[q]:
+            row["mae"][name] = float(err[:, col:col + count].mean()) if err is not None else float("nan")
+            row["mean_mae"][name] = float(ref[:, col:col + count].mean()) if ref is not None else float("nan")
+            col += count
+    return table
