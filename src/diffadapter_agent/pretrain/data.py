@@ -114,6 +114,6 @@ def majority_answers(records: Sequence[dict]) -> Dict[str, str]:
     counts: Dict[str, Dict[str, int]] = {}
     for rec in records:
         for qtype, answer in rec["qa"]:
-            counts.setdefault(qtype, {})
-            counts[qtype][answer] = counts[qtype].get(answer, 0) + 1
+            seen = counts.setdefault(qtype, {})
+            seen[answer] = seen.get(answer, 0) + 1
     return {q: sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[0][0] for q, c in counts.items() if c}

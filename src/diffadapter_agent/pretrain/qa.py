@@ -8,9 +8,9 @@ are the same whether it is asked these questions or asked to plan.
 
 Every answer of the shipped question set ("binned", `QUESTIONS`) is one of a small closed set (`answer_sets`),
 so accuracy is exact match per question type. The "numeric" set (`QUESTION_SETS`) adds two open questions whose
-answers are numbers about the frame, what a planner reads (docs/mini-vlm.md: given the route's poses ahead and the
-lead's gap and closing speed as inputs, the agent is 11.6 PDMS above the ego-status MLP): where the route's lane centre lies ahead, and the lead vehicle's
-gap and closing speed. They are asked before the meta-action, so the chain of causation runs through them.
+answers are numbers about the frame: where the route's lane centre lies ahead, and the lead vehicle's gap and
+closing speed (docs/mini-vlm.md: given these as inputs, the agent is 11.6 PDMS above the ego-status MLP). They
+are asked before the meta-action, so the chain of causation runs through them.
 """
 from __future__ import annotations
 
@@ -188,11 +188,15 @@ def conversation(qa: Sequence[Tuple[str, str]]) -> Tuple[str, List[Tuple[int, in
     return text, spans
 
 
-def frame_qa(facts, types: Optional[Sequence[str]] = None, questions: str = "binned") -> List[Tuple[str, str]]:
-    """[(question type, answer)] of one frame, in the order of the question set (optionally only `types`)."""
+def _question_order(questions: str) -> Tuple[str, ...]:
     if questions not in QUESTION_SETS:
         raise ValueError(f"unknown question set {questions!r}; choose one of {sorted(QUESTION_SETS)}")
-    order = QUESTION_SETS[questions]
+    return QUESTION_SETS[questions]
+
+
+def frame_qa(facts, types: Optional[Sequence[str]] = None, questions: str = "binned") -> List[Tuple[str, str]]:
+    """[(question type, answer)] of one frame, in the order of the question set (optionally only `types`)."""
+    order = _question_order(questions)
     ans = answers(facts)
     if any(q in NUMERIC_TYPES for q in order):
         ans.update(numeric_answers(facts))
@@ -202,8 +206,7 @@ def frame_qa(facts, types: Optional[Sequence[str]] = None, questions: str = "bin
 def corpus(questions: str = "binned") -> List[str]:
     """Text the mini-VLM's tokenizer is trained on: every question and closed answer (the "binned" corpus is the
     shipped tokenizer's), plus, for the "numeric" set, its questions and the shape of its answers."""
-    if questions not in QUESTION_SETS:
-        raise ValueError(f"unknown question set {questions!r}; choose one of {sorted(QUESTION_SETS)}")
+    _question_order(questions)  # a known set
     lines = [q for _, q in QUESTIONS]
     for values in answer_sets().values():
         lines.extend(values)

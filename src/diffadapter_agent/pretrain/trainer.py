@@ -181,7 +181,6 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
     numeric = [q for q in types if q in NUMERIC_FIELDS]
     errors: Dict[str, List[List[float]]] = {q: [] for q in numeric}  # per answer with numbers: |pred - true|
     truths: Dict[str, List[List[float]]] = {q: [] for q in numeric}
-    unreadable = {q: 0 for q in numeric}
     tokenizer = processor.tokenizer
     for i in range(0, len(records), batch_size):
         batch = list(records[i:i + batch_size])
@@ -201,9 +200,7 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
                         continue
                     got = parse_numbers(qtype, tokenizer.decode(pred[b][sel], skip_special_tokens=True))
                     truths[qtype].append(true)
-                    if not got:
-                        unreadable[qtype] += 1
-                    else:
+                    if got:  # an unreadable answer counts against `readable`, not in the error
                         errors[qtype].append([abs(a - t) for a, t in zip(got, true)])
     source = train_records if train_records is not None else records
     majority = majority_answers(source)
