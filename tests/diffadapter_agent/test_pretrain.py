@@ -116,6 +116,14 @@ def test_records_match_facts_and_resumed_training_matches_uninterrupted(small_sy
         assert {q: answers[q] for q in qa.QUESTION_TYPES} == dict(binned["qa"])
         assert len(re.findall(r"[+-]\d+\.\d+", answers["route"])) == 10
         assert (answers["lead_numbers"] == "None.") == (dict(binned["qa"])["lead"] == "No.")
+    from diffadapter_agent.model.backbone.prompt import SLOT_LINE
+
+    slotted = scene_records(str(small_synth_world), "navtrain", questions="slots")
+    for binned, rec in zip(records, slotted):  # the same answers after the planner's prompt, with its scene slots
+        assert rec["token"] == binned["token"] and dict(rec["qa"]) == dict(binned["qa"])
+        assert rec["prompt"].endswith(SLOT_LINE + "<|im_end|>\n<|im_start|>assistant\n")
+        assert len(rec["slots"]) == len(qa.SLOTS) and all(0 <= k < qa.SLOT_BINS for k in rec["slots"])
+        assert (rec["slots"][10] == qa.NO_LEAD_BIN) == (dict(binned["qa"])["lead"] == "No.")
     cfg = PretrainConfig(steps=3, batch_size=2, save_every=2, warmup_steps=1)
     full = pretrain(records, tmp_path / "full", cfg, SMALL, progress=False)
     part = pretrain(records, tmp_path / "part", replace(cfg, steps=2), SMALL, progress=False)
@@ -214,3 +222,65 @@ def test_numbers_are_read_back_and_compared_with_the_training_mean(tmp_path):
     assert silent["route"]["readable"] == 0.0 and np.isnan(silent["route"]["mae"]["lane centre y [m]"])
     assert silent["lead_numbers"]["with_numbers"] == 2 and silent["route"]["accuracy"] == 0.0
     assert qa.parse_numbers("route", "y +0.1 m.") is None and qa.parse_numbers("lead_numbers", "None.") == []
+
+
+def test_scene_slot_bins_of_hand_written_facts():
+    route = ((5.0, 0.0, 0.0), (10.0, -0.5, -0.1), (20.0, 9.0, 0.7), (30.0, -14.0, -0.9), (40.0, 100.0, 0.0))
+    f = _facts(lead_gap=30.0, lead_closing=True, lead_closing_speed=None, route_ahead=route)
+    bins = qa.slot_bins(f)
+    # signed slots: 19 bins over [-r, r] with edges r * t|t|, t = -1, -17/19, ..., 1: the centre bin 9 holds 0
+    edges_10 = 4.0 * np.array([t * abs(t) for t in np.linspace(-1, 1, 20)])  # y at 10 m, r = 4 m
+    assert bins[0] == 9 and bins[5] == 9 and bins[9] == 9  # y at 5 m, heading at 5 m and 40 m: 0
+    assert edges_10[bins[1]] <= -0.5 < edges_10[bins[1] + 1]
+    assert bins[2] == 18 and bins[4] == 18  # 9 m beyond y's 8 m range at 20 m, 100 m beyond 20 m at 40 m: end bin
+    assert bins[3] == 0 and bins[8] == 0  # -14 m and -0.9 rad: exactly the lower range ends
+    assert bins[7] == 18 and qa.bin_value("heading", 0.6, 18) == pytest.approx(0.6 * ((17 / 19) ** 2 + 1) / 2)
+    assert bins[10] == 9 and qa.bin_value("gap", 60.0, 9) == pytest.approx(30.0)  # 30 m of 60 in 19 even bins
+    assert bins[11] == 9  # a lead with no closing speed on record: 0 m/s
+    none = qa.slot_bins(_facts(route_ahead=route))
+    assert none[10:] == [qa.NO_LEAD_BIN] * 2 and qa.bin_value("gap", 60.0, qa.NO_LEAD_BIN) is None
+    with pytest.raises(ValueError, match="no route_ahead"):
+        qa.slot_bins(_facts())
+    # the slots set answers the planner's request with the meta-action, then asks the binned questions
+    assert [q for q, _ in qa.frame_qa(f, questions="slots")] == ["action"] + list(qa.QUESTION_TYPES[:-1])
+    assert qa.corpus("slots") == qa.corpus("binned")
+
+
+def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
+    from PIL import Image
+
+    from diffadapter_agent.model.backbone.prompt import (SLOT_LINE, SLOT_TOKENS, EgoStatusSample, PlanningSample,
+                                                         has_scene_slots, prompt_text)
+
+    processor = build_processor(replace(SMALL, questions="slots"))
+    tok = processor.tokenizer
+    assert has_scene_slots(tok) and not has_scene_slots(build_processor(SMALL).tokenizer)
+    status = EgoStatusSample(np.zeros(3), np.array([6.0, 0.0]), np.zeros(2))
+    sample = PlanningSample(np.zeros((90, 160, 3), np.uint8), np.array([0, 1, 0, 0]), (status,) * 4)
+    text = prompt_text(sample, slots=True)
+    assert text == prompt_text(sample).replace("seconds.<|im_end|>", "seconds.\n" + SLOT_LINE + "<|im_end|>")
+    image = tmp_path / "cam.png"
+    Image.fromarray(np.zeros((90, 160, 3), np.uint8)).save(image)
+    route = tuple((d, 0.05 * d, 0.01 * d) for d in (5.0, 10.0, 20.0, 30.0, 40.0))
+    facts = [_facts(route_ahead=route, lead_gap=12.0, lead_closing_speed=3.0), _facts(route_ahead=route)]
+    records = [{"token": f"t{i}", "log_name": "l", "image": str(image), "prompt": text,
+                "qa": [list(p) for p in qa.frame_qa(f, questions="slots")], "slots": qa.slot_bins(f)}
+               for i, f in enumerate(facts)]
+    enc = encode_batch(records, processor)
+    bin_ids = tok.convert_tokens_to_ids(list(qa.BIN_TOKENS))
+    for b, rec in enumerate(records):
+        ids, labels, which = enc["input_ids"][b], enc["labels"][b], enc["answer_index"][b]
+        slot_at = [int(torch.nonzero(ids == tok.convert_tokens_to_ids(t))[0]) for t in SLOT_TOKENS]
+        assert [int(labels[p + 1]) for p in slot_at] == [bin_ids[k] for k in rec["slots"]]
+        assert (which[[p + 1 for p in slot_at]] == -1).all()
+        # the first answer follows the planner's own prompt; the other answers follow their questions
+        assert tok.decode(labels[which == 0]) == dict(rec["qa"])["action"] + "<|im_end|>"
+        assert int((labels != IGNORE).sum()) == len(SLOT_TOKENS) + sum(
+            len(tok(a + "<|im_end|>", add_special_tokens=False)["input_ids"]) for _, a in rec["qa"])
+    # a model that always names bin 9 (0 m / 0 rad, a 28-31 m gap, 0 m/s): exact where the truth is bin 9
+    table = answer_accuracy(_Oracle(len(tok), constant=bin_ids[9]), processor, records)
+    y5, gap = table["slot:lane centre y at 5 m"], table["slot:lead gap"]
+    assert y5["n"] == 2 and y5["accuracy"] == np.mean([r["slots"][0] == 9 for r in records])
+    true_gap = qa.bin_value("gap", 60.0, qa.slot_bins(facts[0])[10])
+    assert gap["with_values"] == 1 and gap["mae"] == pytest.approx(abs(qa.bin_value("gap", 60.0, 9) - true_gap))
+    assert gap["majority"] == 0.5 and table["action"]["n"] == 2

@@ -34,7 +34,8 @@ import torch
 
 from diffadapter_agent.agent.navsim_compat import AbstractFeatureBuilder
 from diffadapter_agent.model.backbone.prompt import (ConditionFeatures, EgoStatusSample, PlanningSample,
-                                                     build_features, prompt_text, sample_from_agent_input)
+                                                     build_features, has_scene_slots, prompt_text,
+                                                     sample_from_agent_input)
 
 CONCATENATED_KEYS = ("pixel_values", "pixel_values_u8", "image_grid_thw")  # joined along patches / images
 CAMERAS = ("CAM_F0",)  # the features read the front camera ...
@@ -63,6 +64,7 @@ class FeatureProcessor:
         self.history_length = int(history_length)
         self.history_scale = float(history_scale)
         self.backbone_kind = backbone_kind
+        self.scene_slots = has_scene_slots(processor.tokenizer)  # the prompt ends with the slot line
         size = dict(processor.image_processor.size)
         if min_pixels is not None:
             size["shortest_edge"] = int(min_pixels)
@@ -83,7 +85,7 @@ class FeatureProcessor:
     def build(self, agent_input: Any) -> Dict[str, torch.Tensor]:
         """One scene's feature tensors (CPU, unbatched); see the module docstring."""
         cond = build_features([sample_from_agent_input(agent_input)], self.processor, self.backbone,
-                              history_length=self.history_length)
+                              history_length=self.history_length, slots=self.scene_slots)
         length, limit = int(cond.input_ids.shape[1]), self.max_prompt_tokens
         if length > limit:
             raise ValueError(f"prompt has {length} tokens, more than max_prompt_tokens={limit}; raise "
@@ -157,7 +159,7 @@ class FeatureProcessor:
                 "history_length": self.history_length, "ego_status": "v2,a2,cmd4",
                 "vocab": len(self.processor.tokenizer), "image_size": dict(ip.size), "patch_size": ip.patch_size,
                 "merge_size": ip.merge_size, "image_mean": list(ip.image_mean), "image_std": list(ip.image_std),
-                "prompt": _prompt_probe()}
+                "prompt": _prompt_probe(self.scene_slots)}
 
     def fingerprint(self) -> str:
         """A short hash of `info()` (a stale feature cache is refused)."""
@@ -288,8 +290,8 @@ def _left_pad(x: torch.Tensor, pad: int, value: int) -> torch.Tensor:
     return torch.cat([torch.full(shape, value, dtype=torch.int64), x.to(torch.int64)], dim=-1)
 
 
-def _prompt_probe() -> str:
+def _prompt_probe(slots: bool = False) -> str:
     """Hash of the prompt text of a fixed sample: changes whenever the prompt template changes."""
     status = EgoStatusSample(np.array([-1.0, 0.5, 0.1]), np.array([5.0, 0.0]), np.array([0.1, 0.0]))
     probe = PlanningSample(np.zeros((8, 8, 3), np.uint8), np.array([0, 1, 0, 0]), (status,) * 4)
-    return hashlib.sha256(prompt_text(probe).encode()).hexdigest()[:12]
+    return hashlib.sha256(prompt_text(probe, slots).encode()).hexdigest()[:12]

@@ -12,7 +12,8 @@ Stages, each kept under ``--out`` and resumed when the command runs again:
 5. ``eval-navtest.json``: teacher-forced answer accuracy per question type on the world's navtest (held-out
    logs) next to the majority answer of the pretraining records; for the numeric questions of
    ``--questions numeric`` also the mean absolute error of the numbers read back, next to always answering the
-   pretraining records' mean.
+   pretraining records' mean; for the scene slots of ``--questions slots`` the bin named at each slot, exact,
+   within one bin and as the error of its centre.
 
 ``--eval-data-root ROOT`` measures the same on another root's ``--eval-split`` (e.g. the demo world's navtest)
 and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
@@ -93,6 +94,8 @@ def evaluate_model(model_dir: Path, records: Sequence[dict], train_records: Sequ
 def format_accuracy(table: dict) -> str:
     lines = [f"{'question':<12} {'n':>5} {'mini-VLM':>9} {'majority':>9}  majority answer", "-" * 72]
     for q, row in table.items():
+        if q.startswith("slot:"):
+            continue
         lines.append(f"{q:<12} {row['n']:>5} {100 * row['accuracy']:>8.1f}% {100 * row['majority']:>8.1f}%  "
                      f"{row['majority_answer']}")
     numeric = [(q, row) for q, row in table.items() if "mae" in row]
@@ -103,6 +106,14 @@ def format_accuracy(table: dict) -> str:
             for name in row["mae"]:
                 lines.append(f"{q + ': ' + name:<40} {row['with_numbers']:>5} {100 * row['readable']:>8.1f}% "
                              f"{row['mae'][name]:>13.3f} {row['mean_mae'][name]:>9.3f}")
+    slots = [(q[len("slot:"):], row) for q, row in table.items() if q.startswith("slot:")]
+    if slots:
+        lines += ["", f"{'scene slot':<30} {'n':>5} {'exact':>7} {'+-1 bin':>8} {'majority':>9} {'MAE':>8} "
+                  f"{'mean MAE':>9}", "-" * 82]
+        for name, row in slots:
+            lines.append(f"{name + ' [' + row['unit'] + ']':<30} {row['n']:>5} {100 * row['accuracy']:>6.1f}% "
+                         f"{100 * row['within_one']:>7.1f}% {100 * row['majority']:>8.1f}% {row['mae']:>8.3f} "
+                         f"{row['mean_mae']:>9.3f}")
     return "\n".join(lines)
 
 
@@ -118,8 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-signals", choices=SIGNAL_RULES, default=WORLD_SIGNALS,
                    help="signal rule of the pretraining world (default: %(default)s, the shipped run's)")
     p.add_argument("--questions", choices=sorted(QUESTION_SETS), default="binned",
-                   help="QA set taught: binned (closed answers, the shipped run's) or numeric (adds the route's lane "
-                   "centre ahead and the lead's gap and closing speed as numbers) (default: %(default)s)")
+                   help="QA set taught: binned (closed answers after the image), numeric (adds the route's lane "
+                   "centre ahead and the lead's gap and closing speed as numbers) or slots (the binned questions "
+                   "after the planner's own prompt, whose 12 scene-slot tokens are taught those numbers as bins) "
+                   "(default: %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="processes writing the world (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")

@@ -1,7 +1,9 @@
 """QA records of a world's scenes, and their encoding for the causal-LM loss.
 
 A record is one scene's current frame: ``{"token", "log_name", "image", "qa": [[type, answer], ...]}``, where
-``image`` is the CAM_F0 JPEG's path. `write_records` writes them as JSON lines (atomically); the ground truth
+``image`` is the CAM_F0 JPEG's path. Records of a planner question set (`qa.PLANNER_SETS`) also hold ``prompt``,
+the planner's prompt of the scene with the scene-slot line (built from its AgentInput exactly as the agent builds
+it), and ``slots``, the bin index of every scene slot (`qa.SLOTS`). `write_records` writes them as JSON lines (atomically); the ground truth
 comes from `navsim_bridge.facts.scene_facts`, so any OpenScene-format dataset root with maps works.
 """
 from __future__ import annotations
@@ -19,7 +21,9 @@ from navsim_bridge.facts import scene_facts
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import SceneLoader, load_split
 
-from .qa import conversation, frame_qa
+from diffadapter_agent.model.backbone.prompt import SLOT_TOKENS, prompt_text, sample_from_agent_input
+
+from .qa import BIN_TOKENS, PLANNER_SETS, conversation, frame_qa, slot_bins
 
 IGNORE = -100  # label of tokens without loss
 
@@ -29,7 +33,8 @@ def scene_records(data_root: str, split: str, questions: str = "binned") -> List
     question set `questions` (`qa.QUESTION_SETS`)."""
     paths = resolve_paths(data_root=data_root)
     split_info = load_split(split, paths.data_root, paths.devkit_root)
-    loader = SceneLoader.for_split_name(split, paths)
+    planner = questions in PLANNER_SETS
+    loader = SceneLoader.for_split_name(split, paths, sensors=planner)
     sensor_dir = paths.sensor_dir(split_info.data_split)
     maps_root = str(paths.require_maps_root())
     out = []
@@ -37,8 +42,12 @@ def scene_records(data_root: str, split: str, questions: str = "binned") -> List
         window = loader.get_scene(token)
         facts = scene_facts(window, load_road_map(maps_root, window.map_name))
         image = sensor_dir / window.current_frame["cams"]["CAM_F0"]["data_path"]
-        out.append({"token": token, "log_name": window.log_name, "image": str(image),
-                    "qa": [list(pair) for pair in frame_qa(facts, questions=questions)]})
+        rec = {"token": token, "log_name": window.log_name, "image": str(image),
+               "qa": [list(pair) for pair in frame_qa(facts, questions=questions)]}
+        if planner:
+            rec["prompt"] = prompt_text(sample_from_agent_input(loader.get_agent_input(token)), slots=True)
+            rec["slots"] = slot_bins(facts)
+        out.append(rec)
     return out
 
 
@@ -99,12 +108,30 @@ def answer_masks(input_ids: torch.Tensor, tokenizer, num_answers: Sequence[int])
     return labels, which
 
 
+def slot_positions(input_ids: torch.Tensor, tokenizer) -> torch.Tensor:
+    """(B, S) position of every scene-slot token (`SLOT_TOKENS` order) in each row of `input_ids` (B, L)."""
+    ids = tokenizer.convert_tokens_to_ids(list(SLOT_TOKENS))
+    found = torch.stack([input_ids == i for i in ids], dim=1)  # (B, S, L)
+    if not bool((found.sum(-1) == 1).all()):
+        raise ValueError("every prompt must hold each scene-slot token exactly once")
+    return found.to(torch.int64).argmax(-1)
+
+
 def encode_batch(records: Sequence[dict], processor) -> Dict[str, torch.Tensor]:
-    """Processor outputs of a batch (right-padded) plus ``labels`` and ``answer_index``."""
-    texts = [conversation([tuple(p) for p in rec["qa"]])[0] for rec in records]
+    """Processor outputs of a batch (right-padded) plus ``labels`` and ``answer_index``.
+
+    Records with ``slots``: the label after each slot token is its bin token, so that the logits at the slot
+    predict it (the causal-LM loss, with labels that are not the next input there); `answer_index` stays -1."""
+    texts = [conversation([tuple(p) for p in rec["qa"]], rec.get("prompt"))[0] for rec in records]
     images = [load_image(rec["image"]) for rec in records]
     enc = dict(processor(text=texts, images=images, return_tensors="pt", padding=True, padding_side="right"))
     labels, which = answer_masks(enc["input_ids"], processor.tokenizer, [len(rec["qa"]) for rec in records])
+    with_slots = [b for b, rec in enumerate(records) if "slots" in rec]
+    if with_slots:
+        bins = torch.tensor(processor.tokenizer.convert_tokens_to_ids(list(BIN_TOKENS)))
+        where = slot_positions(enc["input_ids"][with_slots], processor.tokenizer)
+        for row, b in enumerate(with_slots):
+            labels[b, where[row] + 1] = bins[torch.tensor(records[b]["slots"])]
     enc["labels"], enc["answer_index"] = labels, which
     return enc
 

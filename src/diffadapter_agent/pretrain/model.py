@@ -7,7 +7,8 @@ interleaved M-RoPE [6, 3, 3]; vision 3 blocks, hidden 64, patch 16, 2x2 merge, D
 is ~27 px wide there; a lit signal lamp ~2 px).
 
 The byte-level BPE tokenizer is trained on the QA corpus (`qa.corpus`) plus the planner's prompt sentences, so
-both are a few tokens per word; the tokenizer and the model are pure functions of the config (and the seed).
+both are a few tokens per word; for the "slots" question set the 12 scene-slot and 20 bin tokens are appended as
+special tokens. The tokenizer and the model are pure functions of the config (and the seed).
 """
 from __future__ import annotations
 
@@ -20,9 +21,10 @@ from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForCondi
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
 from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
+from diffadapter_agent.model.backbone.prompt import SLOT_TOKENS
 from diffadapter_agent.model.backbone.tiny import _CORPUS, CHAT_TEMPLATE, SPECIAL_TOKENS, _special_ids
 
-from .qa import QUESTION_SETS, corpus
+from .qa import BIN_TOKENS, PLANNER_SETS, QUESTION_SETS, corpus
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,8 @@ def build_tokenizer(cfg: MiniVLMConfig) -> PreTrainedTokenizerFast:
     tok.train_from_iterator(list(corpus(cfg.questions)) * 4 + list(_CORPUS) * 4, trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>")
     fast.chat_template = CHAT_TEMPLATE
+    if cfg.questions in PLANNER_SETS:  # the scene slots and their answers, after the learnt vocabulary
+        fast.add_special_tokens({"additional_special_tokens": list(SLOT_TOKENS + BIN_TOKENS)})
     return fast
 
 

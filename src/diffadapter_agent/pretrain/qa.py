@@ -11,6 +11,12 @@ so accuracy is exact match per question type. The "numeric" set (`QUESTION_SETS`
 answers are numbers about the frame: where the route's lane centre lies ahead, and the lead vehicle's gap and
 closing speed (docs/mini-vlm.md: given these as inputs, the agent is 11.6 PDMS above the ego-status MLP). They
 are asked before the meta-action, so the chain of causation runs through them.
+
+The "slots" set asks its questions after the planner's own prompt, which ends with the scene-slot line
+(`backbone.prompt.SLOT_LINE`): the meta-action answers the planner's request, the other binned questions follow.
+At each slot position the model is taught one binned number about the frame (`SLOTS`: the route's lane centre
+ahead and the lead vehicle), so a frozen VLM states them where the planner reads its condition, in the prompt
+itself (docs/mini-vlm.md, "Scene slots").
 """
 from __future__ import annotations
 
@@ -18,6 +24,8 @@ import itertools
 import math
 import re
 from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
 
 from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
 
@@ -46,7 +54,67 @@ QUESTION_TEXT: Dict[str, str] = dict(QUESTIONS + NUMERIC_QUESTIONS)
 QUESTION_SETS: Dict[str, Tuple[str, ...]] = {
     "binned": QUESTION_TYPES,
     "numeric": QUESTION_TYPES[:-1] + NUMERIC_TYPES + QUESTION_TYPES[-1:],
+    "slots": QUESTION_TYPES[-1:] + QUESTION_TYPES[:-1],  # after the planner prompt: its answer, the meta-action, first
 }
+# question sets asked after the planner's prompt with its scene slots (the others: after the image alone)
+PLANNER_SETS = ("slots",)
+
+# Scene slots: what the "slots" set teaches at each `SLOT_TOKENS` position, as one of `BIN_TOKENS`. A signed
+# quantity gets bins 0..SLOT_BINS - 2 over [-range, +range] with edges range * t|t| (t evenly spaced in [-1, 1]:
+# finest near 0), values beyond the range in the end bins; the gap gets SLOT_BINS - 1 even bins over [0, range];
+# the last bin, SLOT_BINS - 1, is "no lead vehicle" for both lead slots.
+SLOT_BINS = 20
+BIN_TOKENS = tuple(f"<|bin_{i}|>" for i in range(SLOT_BINS))
+# (name, unit, kind, range): kind "y" / "heading" read `SceneFacts.route_ahead` (the route's lane centre at
+# `navsim_bridge.facts.ROUTE_AHEAD`, ego frame, + left), "gap" / "closing" the lead vehicle
+SLOTS: Tuple[Tuple[str, str, str, float], ...] = (
+    tuple((f"lane centre y at {d} m", "m", "y", r) for d, r in zip((5, 10, 20, 30, 40), (2.0, 4.0, 8.0, 14.0, 20.0)))
+    + tuple((f"lane centre heading at {d} m", "rad", "heading", r)
+            for d, r in zip((5, 10, 20, 30, 40), (0.2, 0.35, 0.6, 0.9, 1.2)))
+    + (("lead gap", "m", "gap", 60.0), ("lead closing speed", "m/s", "closing", 8.0)))
+NO_LEAD_BIN = SLOT_BINS - 1
+
+
+def slot_edges(kind: str, limit: float) -> np.ndarray:
+    """(SLOT_BINS,) bin edges of a slot (SLOT_BINS - 1 bins; see `SLOTS`)."""
+    if kind == "gap":
+        return np.linspace(0.0, limit, SLOT_BINS)
+    t = np.linspace(-1.0, 1.0, SLOT_BINS)
+    return limit * t * np.abs(t)
+
+
+def value_bin(kind: str, limit: float, value: float) -> int:
+    """The bin of `value` in a slot (the end bins take what lies beyond the range)."""
+    if kind == "gap":
+        return int(np.clip(value / limit * (SLOT_BINS - 1), 0, SLOT_BINS - 2))
+    return int(np.clip(np.searchsorted(slot_edges(kind, limit), value) - 1, 0, SLOT_BINS - 2))
+
+
+def bin_value(kind: str, limit: float, index: int) -> Optional[float]:
+    """The centre of bin `index` of a slot (None for the no-lead bin of a lead slot)."""
+    if index >= SLOT_BINS - 1:
+        return None
+    edges = slot_edges(kind, limit)
+    return float((edges[index] + edges[index + 1]) / 2)
+
+
+def slot_bins(facts) -> List[int]:
+    """The bin index of every slot (`SLOTS` order) from a `SceneFacts` with `route_ahead`."""
+    if len(facts.route_ahead) == 0:
+        raise ValueError(f"scene {facts.token}: the facts hold no route_ahead; scene slots need it")
+    route = np.asarray(facts.route_ahead, dtype=np.float64)  # (5, 3) x, y, heading
+    out = []
+    for i, (_, _, kind, limit) in enumerate(SLOTS):
+        if kind in ("y", "heading"):
+            out.append(value_bin(kind, limit, route[i % 5, 1 if kind == "y" else 2]))
+        elif facts.lead_gap is None:
+            out.append(NO_LEAD_BIN)
+        elif kind == "gap":
+            out.append(value_bin(kind, limit, facts.lead_gap))
+        else:
+            speed = 0.0 if facts.lead_closing_speed is None else facts.lead_closing_speed
+            out.append(value_bin(kind, limit, speed))
+    return out
 
 GAP_BINS = ((10.0, "under 10 m"), (20.0, "10 to 20 m"), (40.0, "20 to 40 m"), (math.inf, "40 to 60 m"))
 JUNCTION_BINS = ((20.0, "under 20 m"), (40.0, "20 to 40 m"), (math.inf, "40 to 60 m"))
@@ -172,15 +240,23 @@ def answer_sets() -> Dict[str, List[str]]:
     return {q: sets[q] for q in QUESTION_TYPES}
 
 
-def conversation(qa: Sequence[Tuple[str, str]]) -> Tuple[str, List[Tuple[int, int, str]]]:
+def conversation(qa: Sequence[Tuple[str, str]], prompt: Optional[str] = None) -> Tuple[str, List[Tuple[int, int, str]]]:
     """Chat text of one frame's QA, and the character spans (start, end, question type) of each answer
-    (answer text plus its closing ``<|im_end|>``: what the loss is taken on)."""
-    text = f"<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n<|im_start|>user\nFront camera: {IMAGE_PLACEHOLDER}\n"
+    (answer text plus its closing ``<|im_end|>``: what the loss is taken on).
+
+    `prompt`: the planner's prompt (`backbone.prompt.prompt_text`, ending with the assistant header); the first
+    answer then answers it, and the questions start with the second. Without it the conversation opens with the
+    front camera and the first question."""
+    if prompt is None:
+        text = f"<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n<|im_start|>user\nFront camera: {IMAGE_PLACEHOLDER}\n"
+    else:
+        text = prompt
     spans = []
     for i, (qtype, answer) in enumerate(qa):
         if i:
             text += "<|im_start|>user\n"
-        text += f"{QUESTION_TEXT[qtype]}<|im_end|>\n<|im_start|>assistant\n"
+        if i or prompt is None:
+            text += f"{QUESTION_TEXT[qtype]}<|im_end|>\n<|im_start|>assistant\n"
         start = len(text)
         text += f"{answer}<|im_end|>"
         spans.append((start, len(text), qtype))
@@ -204,13 +280,14 @@ def frame_qa(facts, types: Optional[Sequence[str]] = None, questions: str = "bin
 
 
 def corpus(questions: str = "binned") -> List[str]:
-    """Text the mini-VLM's tokenizer is trained on: every question and closed answer (the "binned" corpus is the
-    shipped tokenizer's), plus, for the "numeric" set, its questions and the shape of its answers."""
+    """Text the mini-VLM's tokenizer is trained on: every question and closed answer (the "binned" and "slots"
+    sets' corpus), plus, for the "numeric" set, its questions and the shape of its answers. The slot and bin
+    tokens are not learnt from text: `pretrain.model.build_tokenizer` adds them as special tokens."""
     _question_order(questions)  # a known set
     lines = [q for _, q in QUESTIONS]
     for values in answer_sets().values():
         lines.extend(values)
-    if questions != "binned":
+    if questions == "numeric":
         lines.extend(q for _, q in NUMERIC_QUESTIONS)
         lines.extend(["y +0.0, -0.1, +1.2, -3.4, +5.6 m; heading +0.00, -0.07, +0.18, -0.29, +1.39 rad.",
                       "None.", "12.3 m, closing at +4.5 m/s.", "67.8 m, closing at -9.0 m/s."])

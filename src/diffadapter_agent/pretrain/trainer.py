@@ -20,9 +20,9 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .data import encode_batch, majority_answers
+from .data import encode_batch, majority_answers, slot_positions
 from .model import MiniVLMConfig, build_mini_vlm
-from .qa import NUMERIC_FIELDS, parse_numbers
+from .qa import BIN_TOKENS, NUMERIC_FIELDS, SLOTS, bin_value, parse_numbers
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,13 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
     Numeric questions (`qa.NUMERIC_FIELDS`) also get their numbers read back: the argmax tokens over the answer
     (each predicted after the true tokens before it) are decoded and parsed, and the mean absolute error per
     group of numbers is given beside that of always answering the training records' mean (`mae`, `mean_mae`);
-    `readable` is the share of answers with numbers whose prediction parses to as many numbers."""
+    `readable` is the share of answers with numbers whose prediction parses to as many numbers.
+
+    Scene slots (records with ``slots``) get one row each, keyed ``slot:<name>``: the bin the model ranks first
+    among the bin tokens at the slot's position, exact and within one bin (`within_one`), beside the training
+    records' most frequent bin; `mae` / `mean_mae` compare bin centres (scenes with a lead only, for the lead
+    slots; a predicted "no lead" there is scored as the mean) with the true bin's centre, for the model and for
+    always giving the training records' mean."""
     model.eval()
     types = list(dict.fromkeys(q for rec in records for q, _ in rec["qa"]))  # in the order asked
     hits = {q: 0 for q in types}
@@ -182,11 +188,19 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
     errors: Dict[str, List[List[float]]] = {q: [] for q in numeric}  # per answer with numbers: |pred - true|
     truths: Dict[str, List[List[float]]] = {q: [] for q in numeric}
     tokenizer = processor.tokenizer
+    slotted = [rec for rec in records if "slots" in rec]
+    slot_pred: List[List[int]] = []  # per slotted record: the predicted bin of each slot
+    bin_ids = torch.tensor(tokenizer.convert_tokens_to_ids(list(BIN_TOKENS))) if slotted else None
     for i in range(0, len(records), batch_size):
         batch = list(records[i:i + batch_size])
         enc = encode_batch(batch, processor)
         labels, which = enc.pop("labels"), enc.pop("answer_index")
         logits = model(**enc).logits  # (B, L, V)
+        rows = [b for b, rec in enumerate(batch) if "slots" in rec]
+        if rows:
+            where = slot_positions(enc["input_ids"][rows], tokenizer)  # (b, S)
+            at = logits[torch.tensor(rows)[:, None], where]  # (b, S, V)
+            slot_pred.extend(at[..., bin_ids].argmax(-1).tolist())
         pred = logits[:, :-1].argmax(-1)
         target, idx = labels[:, 1:], which[:, 1:]
         for b, rec in enumerate(batch):
@@ -226,4 +240,28 @@ def answer_accuracy(model, processor, records: Sequence[dict], batch_size: int =
             row["mae"][name] = float(err[:, col:col + count].mean()) if err is not None else float("nan")
             row["mean_mae"][name] = float(ref[:, col:col + count].mean()) if ref is not None else float("nan")
             col += count
+    if slotted:
+        table.update(_slot_table(np.array([rec["slots"] for rec in slotted]), np.array(slot_pred),
+                                 np.array([rec["slots"] for rec in source if "slots" in rec])))
     return table
+
+
+def _slot_table(true: np.ndarray, pred: np.ndarray, train: np.ndarray) -> Dict[str, Dict[str, Any]]:
+    """Rows of `answer_accuracy` for the scene slots; true / pred (N, S) and train (M, S) bin indices."""
+    out: Dict[str, Dict[str, Any]] = {}
+    for j, (name, unit, kind, limit) in enumerate(SLOTS):
+        centre = np.array([np.nan if v is None else v for v in (bin_value(kind, limit, k) for k in range(len(BIN_TOKENS)))])
+        t, p = true[:, j], pred[:, j]
+        majority = int(np.bincount(train[:, j], minlength=len(BIN_TOKENS)).argmax()) if len(train) else -1
+        known = ~np.isnan(centre[t])  # the true bin has a value (a lead vehicle, for the lead slots)
+        train_values = centre[train[:, j]] if len(train) else np.array([])
+        mean = float(np.nanmean(train_values)) if np.isfinite(train_values).any() else float("nan")
+        guess = np.where(np.isnan(centre[p]), mean, centre[p])  # "no lead" where there is one: scored as the mean
+        out[f"slot:{name}"] = {
+            "n": int(len(t)), "accuracy": float((p == t).mean()) if len(t) else float("nan"),
+            "within_one": float((np.abs(p - t) <= 1).mean()) if len(t) else float("nan"),
+            "majority": float((t == majority).mean()) if len(t) else float("nan"), "majority_bin": majority,
+            "unit": unit, "with_values": int(known.sum()),
+            "mae": float(np.abs(guess[known] - centre[t][known]).mean()) if known.any() else float("nan"),
+            "mean_mae": float(np.abs(mean - centre[t][known]).mean()) if known.any() else float("nan")}
+    return out

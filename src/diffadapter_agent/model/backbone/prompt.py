@@ -19,6 +19,11 @@ The prompt is Qwen chat markup written out directly (identical for the tiny toke
     Plan the ego trajectory for the next 4 seconds.<|im_end|>
     <|im_start|>assistant
 
+A backbone whose tokenizer holds the scene-slot tokens (`SLOT_TOKENS`: the mini driving-VLM pretrained with
+``--questions slots``) gets one more line at the end of the user turn, ``Scene: <|slot_0|>...<|slot_11|>``: fixed
+text, the same for every scene, at whose positions that VLM was taught to state the road ahead and the lead
+vehicle (docs/mini-vlm.md, "Scene slots"); any other tokenizer (Cosmos-Reason2-8B's) gets the prompt above.
+
 The processor expands `<|image_pad|>` to the image's token count. `build_features` pads a batch (left or right),
 returns the validity mask, and computes explicit M-RoPE positions with the backbone's stock `get_rope_index`
 (never the stateful `rope_deltas`).
@@ -37,6 +42,8 @@ COMMANDS = ("turn left", "go straight", "turn right", "unknown")
 HISTORY_DT = 0.5  # [s] NAVSIM history spacing (2 Hz)
 SYSTEM_PROMPT = "You are a driving assistant that plans safe and accurate trajectories."
 IMAGE_PLACEHOLDER = "<|vision_start|><|image_pad|><|vision_end|>"
+SLOT_TOKENS = tuple(f"<|slot_{i}|>" for i in range(12))  # scene slots, in order (pretrain.qa.SLOTS says what each holds)
+SLOT_LINE = "Scene: " + "".join(SLOT_TOKENS)
 
 
 @dataclass(frozen=True)
@@ -104,8 +111,14 @@ def _fmt(values: np.ndarray) -> str:
     return ", ".join(f"{round(float(v), 2) + 0.0:.2f}" if np.isfinite(v) else "n/a" for v in values)
 
 
-def prompt_text(sample: PlanningSample) -> str:
-    """The chat-markup prompt of one sample (see the module docstring)."""
+def has_scene_slots(tokenizer: Any) -> bool:
+    """Whether `tokenizer` holds every scene-slot token (then the prompt ends with `SLOT_LINE`)."""
+    vocab = tokenizer.get_vocab()
+    return all(token in vocab for token in SLOT_TOKENS)
+
+
+def prompt_text(sample: PlanningSample, slots: bool = False) -> str:
+    """The chat-markup prompt of one sample (see the module docstring); `slots` appends `SLOT_LINE`."""
     n = len(sample.statuses)
     history = "; ".join(f"t{-(n - 1 - i) * HISTORY_DT:+.1f} s: ({_fmt(s.pose)})" for i, s in enumerate(sample.statuses))
     now = sample.statuses[-1]
@@ -114,6 +127,8 @@ def prompt_text(sample: PlanningSample) -> str:
             f"Ego history in the current ego frame (x, y in m, heading in rad), oldest first:\n{history}.\n"
             f"Current velocity ({_fmt(now.velocity)}) m/s, acceleration ({_fmt(now.acceleration)}) m/s^2.\n"
             "Plan the ego trajectory for the next 4 seconds.")
+    if slots:
+        user += "\n" + SLOT_LINE
     return (f"<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n"
             f"<|im_start|>user\n{user}<|im_end|>\n<|im_start|>assistant\n")
 
@@ -170,7 +185,8 @@ def ego_status_array(samples: Sequence[PlanningSample]) -> np.ndarray:
 
 
 def build_features(samples: Sequence[PlanningSample], processor: Any, backbone: Any, *,
-                   padding_side: str = "left", history_length: int = 4) -> ConditionFeatures:
+                   padding_side: str = "left", history_length: int = 4,
+                   slots: Optional[bool] = None) -> ConditionFeatures:
     """Tokenise, pad and position a batch of samples.
 
     Args:
@@ -179,12 +195,15 @@ def build_features(samples: Sequence[PlanningSample], processor: Any, backbone: 
         backbone: the `QwenVLBackbone` whose `rope_index` gives the M-RoPE positions.
         padding_side: "left" or "right".
         history_length: T, statuses given to the history encoder.
+        slots: end the prompts with the scene-slot line; None: when the processor's tokenizer has the slots.
     """
     if padding_side not in ("left", "right"):
         raise ValueError(f"padding_side ({padding_side!r}) must be 'left' or 'right'")
     if not samples:
         raise ValueError("build_features needs at least one sample")
-    texts = [prompt_text(s) for s in samples]
+    if slots is None:
+        slots = has_scene_slots(processor.tokenizer)
+    texts = [prompt_text(s, slots) for s in samples]
     images = [np.asarray(s.image) for s in samples]
     batch = processor(text=texts, images=images, padding=True, padding_side=padding_side, return_tensors="pt")
     positions = backbone.rope_index(batch["input_ids"], batch["mm_token_type_ids"], batch.get("image_grid_thw"),
