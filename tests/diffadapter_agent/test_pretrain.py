@@ -255,6 +255,12 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     processor = build_processor(replace(SMALL, questions="slots"))
     tok = processor.tokenizer
     assert has_scene_slots(tok) and not has_scene_slots(build_processor(SMALL).tokenizer)
+    from diffadapter_agent.agent.processor import FeatureProcessor  # the agent's prompt follows the tokenizer
+
+    with_slots = FeatureProcessor(processor, None, max_prompt_tokens=512, history_length=4)
+    without = FeatureProcessor(build_processor(SMALL), None, max_prompt_tokens=512, history_length=4)
+    assert with_slots.scene_slots and not without.scene_slots
+    assert with_slots.info()["prompt"] != without.info()["prompt"]
     status = EgoStatusSample(np.zeros(3), np.array([6.0, 0.0]), np.zeros(2))
     sample = PlanningSample(np.zeros((90, 160, 3), np.uint8), np.array([0, 1, 0, 0]), (status,) * 4)
     text = prompt_text(sample, slots=True)
