@@ -3,8 +3,9 @@
 A record is one scene's current frame: ``{"token", "log_name", "image", "qa": [[type, answer], ...]}``, where
 ``image`` is the CAM_F0 JPEG's path. Records of a planner question set (`qa.PLANNER_SETS`) also hold ``prompt``,
 the planner's prompt of the scene with the scene-slot line (built from its AgentInput exactly as the agent builds
-it), and ``slots``, the bin index of every scene slot (`qa.SLOTS`). `write_records` writes them as JSON lines (atomically); the ground truth
-comes from `navsim_bridge.facts.scene_facts`, so any OpenScene-format dataset root with maps works.
+it), and ``slots``, the bin index of every scene slot (`qa.SLOTS`). `write_records` writes records as JSON lines
+(atomically); the ground truth comes from `navsim_bridge.facts.scene_facts`, so any OpenScene-format dataset
+root with maps works.
 """
 from __future__ import annotations
 

@@ -240,7 +240,8 @@ def answer_sets() -> Dict[str, List[str]]:
     return {q: sets[q] for q in QUESTION_TYPES}
 
 
-def conversation(qa: Sequence[Tuple[str, str]], prompt: Optional[str] = None) -> Tuple[str, List[Tuple[int, int, str]]]:
+def conversation(qa: Sequence[Tuple[str, str]],
+                 prompt: Optional[str] = None) -> Tuple[str, List[Tuple[int, int, str]]]:
     """Chat text of one frame's QA, and the character spans (start, end, question type) of each answer
     (answer text plus its closing ``<|im_end|>``: what the loss is taken on).
 

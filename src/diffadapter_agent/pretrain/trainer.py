@@ -250,7 +250,8 @@ def _slot_table(true: np.ndarray, pred: np.ndarray, train: np.ndarray) -> Dict[s
     """Rows of `answer_accuracy` for the scene slots; true / pred (N, S) and train (M, S) bin indices."""
     out: Dict[str, Dict[str, Any]] = {}
     for j, (name, unit, kind, limit) in enumerate(SLOTS):
-        centre = np.array([np.nan if v is None else v for v in (bin_value(kind, limit, k) for k in range(len(BIN_TOKENS)))])
+        values = (bin_value(kind, limit, k) for k in range(len(BIN_TOKENS)))
+        centre = np.array([np.nan if v is None else v for v in values])
         t, p = true[:, j], pred[:, j]
         majority = int(np.bincount(train[:, j], minlength=len(BIN_TOKENS)).argmax()) if len(train) else -1
         known = ~np.isnan(centre[t])  # the true bin has a value (a lead vehicle, for the lead slots)

@@ -42,7 +42,7 @@ COMMANDS = ("turn left", "go straight", "turn right", "unknown")
 HISTORY_DT = 0.5  # [s] NAVSIM history spacing (2 Hz)
 SYSTEM_PROMPT = "You are a driving assistant that plans safe and accurate trajectories."
 IMAGE_PLACEHOLDER = "<|vision_start|><|image_pad|><|vision_end|>"
-SLOT_TOKENS = tuple(f"<|slot_{i}|>" for i in range(12))  # scene slots, in order (pretrain.qa.SLOTS says what each holds)
+SLOT_TOKENS = tuple(f"<|slot_{i}|>" for i in range(12))  # scene slots in order; pretrain.qa.SLOTS: what each holds
 SLOT_LINE = "Scene: " + "".join(SLOT_TOKENS)
 
 
