@@ -256,6 +256,7 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     tok = processor.tokenizer
     assert has_scene_slots(tok) and not has_scene_slots(build_processor(SMALL).tokenizer)
     from diffadapter_agent.agent.processor import FeatureProcessor  # the agent's prompt follows the tokenizer
+    from diffadapter_agent.pretrain.cli import format_accuracy
 
     with_slots = FeatureProcessor(processor, None, max_prompt_tokens=512, history_length=4)
     without = FeatureProcessor(build_processor(SMALL), None, max_prompt_tokens=512, history_length=4)
@@ -290,3 +291,7 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     true_gap = qa.bin_value("gap", 60.0, qa.slot_bins(facts[0])[10])
     assert gap["with_values"] == 1 and gap["mae"] == pytest.approx(abs(qa.bin_value("gap", 60.0, 9) - true_gap))
     assert gap["majority"] == 0.5 and table["action"]["n"] == 2
+    # the command's printout: every question, then one row per slot (no numbers-read-back table)
+    printed = format_accuracy(table)
+    assert "numbers read back" not in printed
+    assert all(any(line.startswith(name + " [") for line in printed.splitlines()) for name, *_ in qa.SLOTS)
