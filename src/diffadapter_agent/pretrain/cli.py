@@ -108,10 +108,10 @@ def format_accuracy(table: dict) -> str:
                              f"{row['mae'][name]:>13.3f} {row['mean_mae'][name]:>9.3f}")
     slots = [(q[len("slot:"):], row) for q, row in table.items() if q.startswith("slot:")]
     if slots:
-        lines += ["", f"{'scene slot':<30} {'n':>5} {'exact':>7} {'+-1 bin':>8} {'majority':>9} {'MAE':>8} "
-                  f"{'mean MAE':>9}", "-" * 82]
+        lines += ["", f"{'scene slot':<34} {'n':>5} {'exact':>7} {'+-1 bin':>8} {'majority':>9} {'MAE':>8} "
+                  f"{'mean MAE':>9}", "-" * 86]
         for name, row in slots:
-            lines.append(f"{name + ' [' + row['unit'] + ']':<30} {row['n']:>5} {100 * row['accuracy']:>6.1f}% "
+            lines.append(f"{name + ' [' + row['unit'] + ']':<34} {row['n']:>5} {100 * row['accuracy']:>6.1f}% "
                          f"{100 * row['within_one']:>7.1f}% {100 * row['majority']:>8.1f}% {row['mae']:>8.3f} "
                          f"{row['mean_mae']:>9.3f}")
     return "\n".join(lines)
