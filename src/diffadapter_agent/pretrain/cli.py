@@ -98,7 +98,7 @@ def format_accuracy(table: dict) -> str:
             continue
         lines.append(f"{q:<12} {row['n']:>5} {100 * row['accuracy']:>8.1f}% {100 * row['majority']:>8.1f}%  "
                      f"{row['majority_answer']}")
-    numeric = [(q, row) for q, row in table.items() if isinstance(row.get("mae"), dict)]  # the numeric set's
+    numeric = [(q, row) for q, row in table.items() if "mae" in row and not q.startswith("slot:")]
     if numeric:
         lines += ["", f"{'numbers read back':<40} {'n':>5} {'readable':>9} {'mini-VLM MAE':>13} {'mean MAE':>9}",
                   "-" * 80]
