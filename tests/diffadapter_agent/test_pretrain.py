@@ -249,8 +249,8 @@ def test_scene_slot_bins_of_hand_written_facts():
 def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     from PIL import Image
 
-    from diffadapter_agent.model.backbone.prompt import (SLOT_LINE, SLOT_TOKENS, EgoStatusSample, PlanningSample,
-                                                         has_scene_slots, prompt_text)
+    from diffadapter_agent.model.backbone.prompt import (BIN_TOKENS, SLOT_LINE, SLOT_TOKENS, EgoStatusSample,
+                                                         PlanningSample, has_scene_slots, prompt_text)
 
     processor = build_processor(replace(SMALL, questions="slots"))
     tok = processor.tokenizer
@@ -274,7 +274,7 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
                 "qa": [list(p) for p in qa.frame_qa(f, questions="slots")], "slots": qa.slot_bins(f)}
                for i, f in enumerate(facts)]
     enc = encode_batch(records, processor)
-    bin_ids = tok.convert_tokens_to_ids(list(qa.BIN_TOKENS))
+    bin_ids = tok.convert_tokens_to_ids(list(BIN_TOKENS))
     for b, rec in enumerate(records):
         ids, labels, which = enc["input_ids"][b], enc["labels"][b], enc["answer_index"][b]
         slot_at = [int(torch.nonzero(ids == tok.convert_tokens_to_ids(t))[0]) for t in SLOT_TOKENS]

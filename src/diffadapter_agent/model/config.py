@@ -16,6 +16,9 @@ switch                      meaning
 ``ego_status_input``        True: an extension beyond the paper (default off): the current ego velocity, acceleration
                             and driving command, as numbers, are embedded and added inside the history encoder
                             (`modules.history`); needs ``use_history_encoder=True``
+``slot_readout``            True: an extension beyond the paper (default off): the frozen VLM's answer distribution
+                            at each scene slot (`QwenVLBackbone.slot_answers`) is embedded and added inside the
+                            history encoder; needs ``use_history_encoder=True`` and a slot-pretrained backbone
 ``interface``               "inside" (the paper's model), "outside_late" (the K adapters are stacked outside the VLM,
                             adapter j cross-attends to late layer j's condition states), "final_only" (the same stack,
                             every adapter cross-attends to the final layer's condition states)
@@ -67,6 +70,8 @@ class DiffAdapterConfig:
     use_history_encoder: bool = True  # False: "no history trajectory encoder"
     # not in the paper: current ego status (velocity, acceleration, command; 8 numbers) embedded into g_t
     ego_status_input: bool = False
+    # not in the paper: the frozen VLM's answers at its scene slots (S x V bin probabilities) embedded into g_t
+    slot_readout: bool = False
     attention: str = "asymmetric"  # "asymmetric" | "bidirectional"
     interface: str = "inside"  # "inside" | "outside_late" | "final_only"
     # --- numerics ----------------------------------------------------------------------------------------------
@@ -104,6 +109,9 @@ class DiffAdapterConfig:
         if self.ego_status_input and not self.use_history_encoder:
             raise ValueError("ego_status_input=True needs use_history_encoder=True: the ego status is embedded "
                              "into the history feature g_t")
+        if self.slot_readout and not self.use_history_encoder:
+            raise ValueError("slot_readout=True needs use_history_encoder=True: the slot answers are embedded into "
+                             "the history feature g_t")
         if self.interface != "inside" and not self.use_adapters:
             raise ValueError(f"interface={self.interface!r} needs use_adapters=True: outside the VLM the adapters "
                              "are the whole trajectory network")

@@ -40,7 +40,7 @@ from torch import nn
 
 from diffadapter_agent.model.attention import additive_mask, joint_mask
 from diffadapter_agent.model.backbone.late_layers import cached_layer_forward, trajectory_rope
-from diffadapter_agent.model.backbone.prompt import ConditionFeatures
+from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS, ConditionFeatures, has_scene_slots
 from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone, attention_implementation
 from diffadapter_agent.model.config import DiffAdapterConfig
 from diffadapter_agent.diagnostics import AdapterDiagnostics, summarize
@@ -59,7 +59,8 @@ class ConditionCache:
     keys/values: K x (B, kv_heads, Lc, head_dim) post-RoPE condition K/V of the late layers; hidden: K x
     (B, Lc, D) the late layers' condition outputs C~ (pre final norm); split_hidden: (B, Lc, D) C^{L-K};
     valid: (B, Lc) bool; position_ids: (3, B, Lc); next_position: (B,) first free M-RoPE position p0;
-    history: (B, D) g_t or None; adapter_memory: K cross-attention (keys, values) or None.
+    history: (B, D) g_t or None; adapter_memory: K cross-attention (keys, values) or None; slot_answers:
+    (B, S, V) the frozen VLM's answer distribution at its scene slots (`slot_readout`) or None.
     """
 
     keys: Tuple[torch.Tensor, ...]
@@ -71,6 +72,7 @@ class ConditionCache:
     next_position: torch.Tensor
     history: Optional[torch.Tensor] = None
     adapter_memory: Optional[Tuple[Memory, ...]] = None
+    slot_answers: Optional[torch.Tensor] = None
 
     @property
     def batch_size(self) -> int:
@@ -95,7 +97,8 @@ class ConditionCache:
                 hidden=tuple(h[b:b + 1, cut].cpu() for h in self.hidden),
                 split_hidden=self.split_hidden[b:b + 1, cut].cpu(), valid=self.valid[b:b + 1, cut].cpu(),
                 position_ids=self.position_ids[:, b:b + 1, cut].cpu(),
-                next_position=self.next_position[b:b + 1].cpu()))
+                next_position=self.next_position[b:b + 1].cpu(),
+                slot_answers=None if self.slot_answers is None else self.slot_answers[b:b + 1].cpu()))
         return out
 
     @classmethod
@@ -121,12 +124,17 @@ class ConditionCache:
             return torch.cat(padded, dim=batch_dim).to(device)
 
         layers = range(len(parts[0].keys))
+        with_slots = [p.slot_answers is not None for p in parts]
+        if any(with_slots) and not all(with_slots):
+            raise ValueError("ConditionCache.stack: some parts carry slot answers and some do not")
+        slot_answers = torch.cat([p.slot_answers for p in parts]).to(device) if all(with_slots) else None
         return cls(keys=tuple(join([p.keys[j] for p in parts], 2) for j in layers),
                    values=tuple(join([p.values[j] for p in parts], 2) for j in layers),
                    hidden=tuple(join([p.hidden[j] for p in parts], 1) for j in layers),
                    split_hidden=join([p.split_hidden for p in parts], 1), valid=join([p.valid for p in parts], 1),
                    position_ids=join([p.position_ids for p in parts], 2, batch_dim=1),
-                   next_position=torch.cat([p.next_position for p in parts]).to(device), history=history)
+                   next_position=torch.cat([p.next_position for p in parts]).to(device), history=history,
+                   slot_answers=slot_answers)
 
 
 @dataclass(frozen=True)
@@ -162,8 +170,13 @@ class DiffAdapterVLA(nn.Module):
         hidden = backbone.hidden_size
         self.embedding = TrajectoryEmbedding(config.pose_dim, config.num_future_poses, hidden,
                                              config.timestep_embed_dim, config.init_std)
+        if config.slot_readout and not has_scene_slots(getattr(backbone.processor, "tokenizer", None)):
+            raise ValueError("slot_readout=True needs a backbone with scene slots (a mini-VLM pretrained with "
+                             "--questions slots); this backbone's tokenizer has none")
         self.history_encoder = (HistoryEncoder(hidden, config.history_mlp_ratio, config.init_std,
-                                               use_status=config.ego_status_input)
+                                               use_status=config.ego_status_input,
+                                               slot_shape=((len(SLOT_TOKENS), len(BIN_TOKENS))
+                                                           if config.slot_readout else None))
                                 if config.use_history_encoder else None)
         self.adapters = (nn.ModuleList(DiffAdapter(hidden, config.adapter_dim, config.adapter_heads,
                                                    config.timestep_embed_dim, config.adapter_ffn_ratio,
@@ -225,10 +238,12 @@ class DiffAdapterVLA(nn.Module):
             position_ids=features.position_ids, mm_token_type_ids=features.mm_token_type_ids,
             pixel_values=features.pixel_values, image_grid_thw=features.image_grid_thw,
             num_late=self.config.num_late_layers)
+        slot_answers = (self.backbone.slot_answers(stream.hidden[-1], features.input_ids)
+                        if self.config.slot_readout else None)
         return ConditionCache(keys=stream.keys, values=stream.values, hidden=stream.hidden,
                               split_hidden=stream.split_hidden, valid=valid, position_ids=features.position_ids,
                               next_position=next_free_position(features.position_ids, valid),
-                              history=self._encode_history(features))
+                              history=self.encode_history(features, slot_answers), slot_answers=slot_answers)
 
     def stack_condition(self, parts: Sequence[ConditionCache], features: ConditionFeatures) -> ConditionCache:
         """`encode_condition` from frozen parts (`ConditionCache.unbatch` of an earlier call) plus a fresh g_t.
@@ -237,14 +252,20 @@ class DiffAdapterVLA(nn.Module):
         `encode_condition(features)` without the VLM forward.
         """
         device = self.backbone.text_model.embed_tokens.weight.device
-        return ConditionCache.stack(parts, device, history=self._encode_history(features.to(device)))
+        stacked = ConditionCache.stack(parts, device)
+        return replace(stacked, history=self.encode_history(features.to(device), stacked.slot_answers))
 
-    def _encode_history(self, features: ConditionFeatures) -> Optional[torch.Tensor]:
-        """g_t (B, D) of the history encoder (with grad), or None without one."""
+    def encode_history(self, features: ConditionFeatures, slot_answers: Optional[torch.Tensor] = None
+                       ) -> Optional[torch.Tensor]:
+        """g_t (B, D) of the history encoder (with grad), or None without one.
+
+        Reads the history fields of `features` (and its ego status with `ego_status_input`) and, with
+        `slot_readout`, the cache's `slot_answers` (B, S, V).
+        """
         if self.history_encoder is None:
             return None
         return self.history_encoder(features.history_poses, features.history_valid, features.history_rho,
-                                    features.ego_status)
+                                    features.ego_status, slot_answers)
 
     def _condition_source(self, cache: ConditionCache, j: int) -> torch.Tensor:
         """The condition states adapter j reads on the cached path: late layer j, or the final layer."""

@@ -27,7 +27,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
+from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SLOT_BINS, SYSTEM_PROMPT
 
 # (question type, question text), asked in this order
 QUESTIONS: Tuple[Tuple[str, str], ...] = (
@@ -59,12 +59,10 @@ QUESTION_SETS: Dict[str, Tuple[str, ...]] = {
 # question sets asked after the planner's prompt with its scene slots (the others: after the image alone)
 PLANNER_SETS = ("slots",)
 
-# Scene slots: what the "slots" set teaches at each `SLOT_TOKENS` position, as one of `BIN_TOKENS`. A signed
-# quantity gets bins 0..SLOT_BINS - 2 over [-range, +range] with edges range * t|t| (t evenly spaced in [-1, 1]:
-# finest near 0), values beyond the range in the end bins; the gap gets SLOT_BINS - 1 even bins over [0, range];
-# the last bin, SLOT_BINS - 1, is "no lead vehicle" for both lead slots.
-SLOT_BINS = 20
-BIN_TOKENS = tuple(f"<|bin_{i}|>" for i in range(SLOT_BINS))
+# Scene slots: what the "slots" set teaches at each `SLOT_TOKENS` position, as one of the `BIN_TOKENS` (both in
+# `backbone.prompt`). A signed quantity gets bins 0..SLOT_BINS - 2 over [-range, +range] with edges range * t|t|
+# (t evenly spaced in [-1, 1]: finest near 0), values beyond the range in the end bins; the gap gets SLOT_BINS - 1
+# even bins over [0, range]; the last bin, SLOT_BINS - 1, is "no lead vehicle" for both lead slots.
 # (name, unit, kind, range): kind "y" / "heading" read `SceneFacts.route_ahead` (the route's lane centre at
 # `navsim_bridge.facts.ROUTE_AHEAD`, ego frame, + left), "gap" / "closing" the lead vehicle
 SLOTS: Tuple[Tuple[str, str, str, float], ...] = (

@@ -20,9 +20,11 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
+from diffadapter_agent.model.backbone.prompt import BIN_TOKENS
+
 from .data import encode_batch, majority_answers, slot_positions
 from .model import MiniVLMConfig, build_mini_vlm
-from .qa import BIN_TOKENS, NUMERIC_FIELDS, SLOTS, bin_value, parse_numbers
+from .qa import NUMERIC_FIELDS, SLOTS, bin_value, parse_numbers
 
 
 @dataclass(frozen=True)

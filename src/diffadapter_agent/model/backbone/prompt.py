@@ -43,6 +43,8 @@ HISTORY_DT = 0.5  # [s] NAVSIM history spacing (2 Hz)
 SYSTEM_PROMPT = "You are a driving assistant that plans safe and accurate trajectories."
 IMAGE_PLACEHOLDER = "<|vision_start|><|image_pad|><|vision_end|>"
 SLOT_TOKENS = tuple(f"<|slot_{i}|>" for i in range(12))  # scene slots in order; pretrain.qa.SLOTS: what each holds
+SLOT_BINS = 20
+BIN_TOKENS = tuple(f"<|bin_{i}|>" for i in range(SLOT_BINS))  # a slot's answer: one of these (pretrain.qa: bin meaning)
 SLOT_LINE = "Scene: " + "".join(SLOT_TOKENS)
 
 
@@ -112,9 +114,11 @@ def _fmt(values: np.ndarray) -> str:
 
 
 def has_scene_slots(tokenizer: Any) -> bool:
-    """Whether `tokenizer` holds every scene-slot token (then the prompt ends with `SLOT_LINE`)."""
+    """Whether `tokenizer` holds every scene-slot and answer-bin token (then the prompt ends with `SLOT_LINE`)."""
+    if tokenizer is None:
+        return False
     vocab = tokenizer.get_vocab()
-    return all(token in vocab for token in SLOT_TOKENS)
+    return all(token in vocab for token in SLOT_TOKENS + BIN_TOKENS)
 
 
 def prompt_text(sample: PlanningSample, slots: bool = False) -> str:

@@ -37,6 +37,7 @@ from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from diffadapter_agent.model.backbone.processor import load_processor
+from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS, has_scene_slots
 from diffadapter_agent.model.checkpoint import key_problems
 from diffadapter_agent.model.config import resolve_dtype
 
@@ -169,6 +170,36 @@ class QwenVLBackbone(nn.Module):
         values = tuple(cache.layers[i].values for i in late)
         return ConditionStream(keys=keys, values=values, hidden=tuple(outputs[i] for i in late),
                                split_hidden=split_input[0])
+
+
+    # ------------------------------------------------------------------------------------------- scene slots
+
+    @torch.no_grad()
+    def slot_answers(self, final_hidden: torch.Tensor, input_ids: torch.Tensor) -> torch.Tensor:
+        """The VLM's answer at each scene slot, as a distribution over the answer bins.
+
+        final_hidden (B, L, D): the last layer's output (before the final norm); input_ids (B, L), each row
+        holding every `SLOT_TOKENS` once. Returns (B, S, V) float32: softmax over the `BIN_TOKENS` rows of the
+        frozen LM head's logits of the final-normed state at slot s, S = len(SLOT_TOKENS), V = len(BIN_TOKENS),
+        the same logits the pretraining taught and its evaluation decodes.
+        """
+        tokenizer = getattr(self.processor, "tokenizer", None)
+        if not has_scene_slots(tokenizer):
+            raise ValueError("slot answers need a backbone whose tokenizer has the scene-slot and answer-bin tokens "
+                             "(a mini-VLM pretrained with --questions slots)")
+        slot_ids = torch.tensor(tokenizer.convert_tokens_to_ids(list(SLOT_TOKENS)), device=input_ids.device)
+        bin_ids = torch.tensor(tokenizer.convert_tokens_to_ids(list(BIN_TOKENS)), device=final_hidden.device)
+        hits = input_ids[:, None, :] == slot_ids[None, :, None]  # (B, S, L)
+        counts = hits.sum(dim=-1)
+        if not bool((counts == 1).all()):
+            raise ValueError(f"every prompt must hold each scene-slot token once, got counts {counts.tolist()}")
+        where = hits.int().argmax(dim=-1)  # (B, S) position of slot s
+        states = torch.gather(final_hidden, 1, where[..., None].expand(-1, -1, final_hidden.shape[-1]))
+        head = self.vlm.get_output_embeddings()
+        logits = self.final_norm(states) @ head.weight[bin_ids].T  # (B, S, V)
+        if getattr(head, "bias", None) is not None:
+            logits = logits + head.bias[bin_ids]
+        return torch.softmax(logits.float(), dim=-1)
 
 
 @contextmanager

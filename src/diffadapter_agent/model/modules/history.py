@@ -21,10 +21,18 @@ is embedded by f_stat: Linear - SiLU - Linear and added before the output block:
     v    = u_bar + f_temp(u_bar) + f_stat(e · STATUS_SCALE)
 
 so the speed reaches g_t as a number instead of only through the (LayerNorm-ed) pose tokens.
+
+Extension, not in the paper (`DiffAdapterConfig.slot_readout`, default off; docs/mini-vlm.md): the frozen VLM's
+answer at each of its S scene slots, a distribution a (B, S, V) over V answer bins, is embedded by f_slot:
+Linear - SiLU - Linear of the flattened (B, S·V) probabilities and added in the same place:
+
+    v    = u_bar + f_temp(u_bar) [+ f_stat(e · STATUS_SCALE)] + f_slot(a)
+
+so what the VLM states about the road and the lead vehicle reaches every adapter through g_t.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from torch import nn
@@ -61,10 +69,12 @@ def history_descriptor(poses: torch.Tensor, valid: torch.Tensor, rho: Optional[t
 class HistoryEncoder(nn.Module):
     """(poses (B, T, 3), valid (B, T), rho (B,) | None, status (B, 8) | None) -> g_t (B, D).
 
-    `use_status=True` adds f_stat (the ego-status extension above); `status` is then required.
+    `use_status=True` adds f_stat (the ego-status extension above); `status` is then required. `slot_shape` (S, V)
+    adds f_slot (the slot-readout extension); `slot_answers` (B, S, V) is then required.
     """
 
-    def __init__(self, hidden_size: int, mlp_ratio: float = 1.0, init_std: float = 0.02, use_status: bool = False):
+    def __init__(self, hidden_size: int, mlp_ratio: float = 1.0, init_std: float = 0.02, use_status: bool = False,
+                 slot_shape: Optional[Tuple[int, int]] = None):
         super().__init__()
         inner = max(1, int(round(hidden_size * mlp_ratio)))
         self.proj = nn.Linear(DESCRIPTOR_DIM, hidden_size)
@@ -76,12 +86,16 @@ class HistoryEncoder(nn.Module):
         self.f_out = nn.Sequential(nn.Linear(hidden_size, inner), nn.GELU(), nn.Linear(inner, hidden_size))
         self.f_stat = (nn.Sequential(nn.Linear(STATUS_DIM, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
                        if use_status else None)
+        self.slot_shape = None if slot_shape is None else (int(slot_shape[0]), int(slot_shape[1]))
+        self.f_slot = (nn.Sequential(nn.Linear(self.slot_shape[0] * self.slot_shape[1], inner), nn.SiLU(),
+                                     nn.Linear(inner, hidden_size))
+                       if self.slot_shape is not None else None)
         init_linear_(self, init_std)
         nn.init.normal_(self.temporal_conv.weight, std=init_std)
         nn.init.zeros_(self.temporal_conv.bias)
 
     def forward(self, poses: torch.Tensor, valid: torch.Tensor, rho: Optional[torch.Tensor] = None,
-                status: Optional[torch.Tensor] = None) -> torch.Tensor:
+                status: Optional[torch.Tensor] = None, slot_answers: Optional[torch.Tensor] = None) -> torch.Tensor:
         dtype = self.proj.weight.dtype
         valid = valid.bool()
         r = history_descriptor(poses.to(dtype), valid, None if rho is None else rho.to(dtype))  # (B, T, 7)
@@ -97,4 +111,10 @@ class HistoryEncoder(nn.Module):
                                  f"got {got}")
             scale = torch.tensor(STATUS_SCALE, dtype=dtype, device=v.device)  # (8,)
             v = v + self.f_stat(status.to(device=v.device, dtype=dtype) * scale)
+        if self.f_slot is not None:
+            want = (poses.shape[0],) + self.slot_shape
+            if slot_answers is None or tuple(slot_answers.shape) != want:
+                got = None if slot_answers is None else tuple(slot_answers.shape)
+                raise ValueError(f"slot_readout needs the slot answers of shape {want}, got {got}")
+            v = v + self.f_slot(slot_answers.to(device=v.device, dtype=dtype).flatten(1))
         return v + self.f_out(self.out_norm(v))

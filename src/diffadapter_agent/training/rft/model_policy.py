@@ -52,14 +52,9 @@ class ModelPolicy:
 
     def rebind(self, cache: ConditionCache, features: ConditionFeatures) -> ConditionCache:
         """``cache`` with its trainable part (g_t) recomputed by the current weights; the VLM part is shared."""
-        encoder = self.model.history_encoder
-        if encoder is None:
+        if self.model.history_encoder is None:
             return replace(cache, adapter_memory=None)
-        f = features.to(self.device)
-        # the same inputs as ``encode_condition`` gives the history encoder (the ego status only where the
-        # features carry it: the ego-status extension of the history encoder)
-        status = getattr(f, "ego_status", None)
-        extra = () if status is None else (status,)
-        history = encoder(f.history_poses, f.history_valid, f.history_rho, *extra)
+        # the same inputs as ``encode_condition`` gives the history encoder (the VLM's slot answers from the cache)
+        history = self.model.encode_history(features.to(self.device), cache.slot_answers)
         return replace(cache, history=history, adapter_memory=None)
 
