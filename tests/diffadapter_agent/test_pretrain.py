@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from diffadapter_agent.model.backbone import slots
 from diffadapter_agent.pretrain import qa
 from diffadapter_agent.pretrain.data import (IGNORE, answer_masks, encode_batch, majority_answers, scene_records,
                                              write_records)
@@ -122,7 +123,7 @@ def test_records_match_facts_and_resumed_training_matches_uninterrupted(small_sy
     for binned, rec in zip(records, slotted):  # the same answers after the planner's prompt, with its scene slots
         assert rec["token"] == binned["token"] and dict(rec["qa"]) == dict(binned["qa"])
         assert rec["prompt"].endswith(SLOT_LINE + "<|im_end|>\n<|im_start|>assistant\n")
-        assert len(rec["slots"]) == len(qa.SLOTS) and all(0 <= k < qa.SLOT_BINS for k in rec["slots"])
+        assert len(rec["slots"]) == len(qa.SLOTS) and all(0 <= k < slots.SLOT_BINS for k in rec["slots"])
         assert (rec["slots"][10] == qa.NO_LEAD_BIN) == (dict(binned["qa"])["lead"] == "No.")
     cfg = PretrainConfig(steps=3, batch_size=2, save_every=2, warmup_steps=1)
     full = pretrain(records, tmp_path / "full", cfg, SMALL, progress=False)
@@ -234,11 +235,11 @@ def test_scene_slot_bins_of_hand_written_facts():
     assert edges_10[bins[1]] <= -0.5 < edges_10[bins[1] + 1]
     assert bins[2] == 18 and bins[4] == 18  # 9 m beyond y's 8 m range at 20 m, 100 m beyond 20 m at 40 m: end bin
     assert bins[3] == 0 and bins[8] == 0  # -14 m and -0.9 rad: exactly the lower range ends
-    assert bins[7] == 18 and qa.bin_value("heading", 0.6, 18) == pytest.approx(0.6 * ((17 / 19) ** 2 + 1) / 2)
-    assert bins[10] == 9 and qa.bin_value("gap", 60.0, 9) == pytest.approx(30.0)  # 30 m of 60 in 19 even bins
+    assert bins[7] == 18 and slots.bin_value("heading", 0.6, 18) == pytest.approx(0.6 * ((17 / 19) ** 2 + 1) / 2)
+    assert bins[10] == 9 and slots.bin_value("gap", 60.0, 9) == pytest.approx(30.0)  # 30 m of 60 in 19 even bins
     assert bins[11] == 9  # a lead with no closing speed on record: 0 m/s
     none = qa.slot_bins(_facts(route_ahead=route))
-    assert none[10:] == [qa.NO_LEAD_BIN] * 2 and qa.bin_value("gap", 60.0, qa.NO_LEAD_BIN) is None
+    assert none[10:] == [qa.NO_LEAD_BIN] * 2 and slots.bin_value("gap", 60.0, qa.NO_LEAD_BIN) is None
     with pytest.raises(ValueError, match="no route_ahead"):
         qa.slot_bins(_facts())
     # the slots set answers the planner's request with the meta-action, then asks the binned questions
@@ -249,8 +250,9 @@ def test_scene_slot_bins_of_hand_written_facts():
 def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     from PIL import Image
 
-    from diffadapter_agent.model.backbone.prompt import (BIN_TOKENS, SLOT_LINE, SLOT_TOKENS, EgoStatusSample,
-                                                         PlanningSample, has_scene_slots, prompt_text)
+    from diffadapter_agent.model.backbone.prompt import (SLOT_LINE, EgoStatusSample, PlanningSample,
+                                                         has_scene_slots, prompt_text)
+    from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOT_TOKENS
 
     processor = build_processor(replace(SMALL, questions="slots"))
     tok = processor.tokenizer
@@ -288,8 +290,8 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     table = answer_accuracy(_Oracle(len(tok), constant=bin_ids[9]), processor, records)
     y5, gap = table["slot:lane centre y at 5 m"], table["slot:lead gap"]
     assert y5["n"] == 2 and y5["accuracy"] == np.mean([r["slots"][0] == 9 for r in records])
-    true_gap = qa.bin_value("gap", 60.0, qa.slot_bins(facts[0])[10])
-    assert gap["with_values"] == 1 and gap["mae"] == pytest.approx(abs(qa.bin_value("gap", 60.0, 9) - true_gap))
+    true_gap = slots.bin_value("gap", 60.0, qa.slot_bins(facts[0])[10])
+    assert gap["with_values"] == 1 and gap["mae"] == pytest.approx(abs(slots.bin_value("gap", 60.0, 9) - true_gap))
     assert gap["majority"] == 0.5 and table["action"]["n"] == 2
     # the command's printout: every question, then one row per slot (no numbers-read-back table)
     printed = format_accuracy(table)

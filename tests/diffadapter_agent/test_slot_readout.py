@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from diffadapter_agent.model.backbone import QwenVLBackbone, build_features
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS
+from diffadapter_agent.model.backbone.slots import (BIN_TOKENS, NO_LEAD_BIN, SLOT_TOKENS, SLOTS, STATED_DIM, bin_value,
+                                                    stated_values)
 from diffadapter_agent.model.backbone.tiny import build_tiny_backbone, random_planning_samples
 from diffadapter_agent.model.config import DiffAdapterConfig
 from diffadapter_agent.model.vla import DiffAdapterVLA
@@ -64,6 +65,27 @@ def test_slot_answers_are_the_lm_heads_bin_distribution_at_each_slot(backbone):
         backbone.slot_answers(torch.zeros(2, feats.input_ids.shape[1], backbone.hidden_size), without.input_ids)
 
 
+def test_stated_values_are_the_expected_bin_centres_and_the_no_lead_probability():
+    bins = torch.tensor([[3, 9, 18, 0, 7, 9, 9, 12, 1, 5, 4, 11], [9] * 10 + [NO_LEAD_BIN] * 2])
+    sure = torch.nn.functional.one_hot(bins, len(BIN_TOKENS)).double()  # (2, S, V)
+    values = stated_values(sure)
+    assert values.shape == (2, STATED_DIM) and STATED_DIM == len(SLOTS) + 2
+    for s, (_, _, kind, limit) in enumerate(SLOTS):
+        assert values[0, s].item() == pytest.approx(bin_value(kind, limit, int(bins[0, s])) / limit)
+    assert values[0, -2:].tolist() == [0.0, 0.0] and values[1, -2:].tolist() == [1.0, 1.0]
+    # half on two bins: the mean of their centres; half on no lead: the lead value of the other half, P = 0.5
+    split = sure[:1].clone()
+    split[0, 10] = 0.0
+    split[0, 10, [2, NO_LEAD_BIN]] = 0.5
+    split[0, 0] = 0.0
+    split[0, 0, [4, 6]] = 0.5
+    halves = stated_values(split)[0]
+    assert halves[0].item() == pytest.approx((bin_value("y", 2.0, 4) + bin_value("y", 2.0, 6)) / 4.0)
+    assert halves[10].item() == pytest.approx(bin_value("gap", 60.0, 2) / 60.0) and halves[-2].item() == 0.5
+    with pytest.raises(ValueError, match="slot answers must have shape"):
+        stated_values(sure[:, :5])
+
+
 def test_slot_readout_reaches_g_t_only_and_every_path_agrees(backbone):
     from diffadapter_agent.training.rft.model_policy import ModelPolicy
 
@@ -72,7 +94,7 @@ def test_slot_readout_reaches_g_t_only_and_every_path_agrees(backbone):
     assert plain.history_encoder.f_slot is None and not any("f_slot" in k for k in plain.trainable_state_dict())
     extra = model.num_trainable_parameters() - plain.num_trainable_parameters()
     assert extra == sum(p.numel() for p in model.history_encoder.f_slot.parameters())
-    assert extra == (SLOT_SHAPE[0] * SLOT_SHAPE[1] + 1) * 56 + (56 + 1) * 32  # 1.75 x 32 = 56 inner units
+    assert extra == (STATED_DIM + 1) * 56 + (56 + 1) * 32  # 1.75 x 32 = 56 inner units
     feats = build_features(random_planning_samples(3, seed=5), backbone.processor, backbone)
     cache = model.encode_condition(feats)
     reference = plain.encode_condition(feats)
@@ -81,7 +103,7 @@ def test_slot_readout_reaches_g_t_only_and_every_path_agrees(backbone):
     # g_t reads the answers: other answers, another g_t
     flipped = cache.slot_answers.flip(-1)
     assert not torch.allclose(model.encode_history(feats, flipped), cache.history)
-    with pytest.raises(ValueError, match="slot answers of shape"):
+    with pytest.raises(ValueError, match="stated slot values of shape"):
         model.encode_history(feats, None)
     # memoised condition and the RFT rebind: the same g_t and the same eps
     stacked = model.stack_condition(cache.unbatch(), feats)

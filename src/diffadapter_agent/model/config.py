@@ -16,9 +16,10 @@ switch                      meaning
 ``ego_status_input``        True: an extension beyond the paper (default off): the current ego velocity, acceleration
                             and driving command, as numbers, are embedded and added inside the history encoder
                             (`modules.history`); needs ``use_history_encoder=True``
-``slot_readout``            True: an extension beyond the paper (default off): the frozen VLM's answer distribution
-                            at each scene slot (`QwenVLBackbone.slot_answers`) is embedded and added inside the
-                            history encoder; needs ``use_history_encoder=True`` and a slot-pretrained backbone
+``slot_readout``            True: an extension beyond the paper (default off): what the frozen VLM states at its scene
+                            slots (`QwenVLBackbone.slot_answers`, read as numbers by `slots.stated_values`) is
+                            embedded and added inside the history encoder; needs ``use_history_encoder=True`` and
+                            a slot-pretrained backbone
 ``interface``               "inside" (the paper's model), "outside_late" (the K adapters are stacked outside the VLM,
                             adapter j cross-attends to late layer j's condition states), "final_only" (the same stack,
                             every adapter cross-attends to the final layer's condition states)
@@ -70,7 +71,7 @@ class DiffAdapterConfig:
     use_history_encoder: bool = True  # False: "no history trajectory encoder"
     # not in the paper: current ego status (velocity, acceleration, command; 8 numbers) embedded into g_t
     ego_status_input: bool = False
-    # not in the paper: the frozen VLM's answers at its scene slots (S x V bin probabilities) embedded into g_t
+    # not in the paper: what the frozen VLM states at its scene slots (14 numbers) embedded into g_t
     slot_readout: bool = False
     attention: str = "asymmetric"  # "asymmetric" | "bidirectional"
     interface: str = "inside"  # "inside" | "outside_late" | "final_only"

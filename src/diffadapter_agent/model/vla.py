@@ -40,7 +40,8 @@ from torch import nn
 
 from diffadapter_agent.model.attention import additive_mask, joint_mask
 from diffadapter_agent.model.backbone.late_layers import cached_layer_forward, trajectory_rope
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS, ConditionFeatures, has_scene_slots
+from diffadapter_agent.model.backbone.prompt import ConditionFeatures
+from diffadapter_agent.model.backbone.slots import STATED_DIM, has_scene_slots, stated_values
 from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone, attention_implementation
 from diffadapter_agent.model.config import DiffAdapterConfig
 from diffadapter_agent.diagnostics import AdapterDiagnostics, summarize
@@ -175,8 +176,7 @@ class DiffAdapterVLA(nn.Module):
                              "--questions slots); this backbone's tokenizer has none")
         self.history_encoder = (HistoryEncoder(hidden, config.history_mlp_ratio, config.init_std,
                                                use_status=config.ego_status_input,
-                                               slot_shape=((len(SLOT_TOKENS), len(BIN_TOKENS))
-                                                           if config.slot_readout else None))
+                                               slot_dim=STATED_DIM if config.slot_readout else 0)
                                 if config.use_history_encoder else None)
         self.adapters = (nn.ModuleList(DiffAdapter(hidden, config.adapter_dim, config.adapter_heads,
                                                    config.timestep_embed_dim, config.adapter_ffn_ratio,
@@ -260,12 +260,13 @@ class DiffAdapterVLA(nn.Module):
         """g_t (B, D) of the history encoder (with grad), or None without one.
 
         Reads the history fields of `features` (and its ego status with `ego_status_input`) and, with
-        `slot_readout`, the cache's `slot_answers` (B, S, V).
+        `slot_readout`, the cache's `slot_answers` (B, S, V), as the numbers they state (`slots.stated_values`).
         """
         if self.history_encoder is None:
             return None
+        slots = None if slot_answers is None else stated_values(slot_answers)
         return self.history_encoder(features.history_poses, features.history_valid, features.history_rho,
-                                    features.ego_status, slot_answers)
+                                    features.ego_status, slots)
 
     def _condition_source(self, cache: ConditionCache, j: int) -> torch.Tensor:
         """The condition states adapter j reads on the cached path: late layer j, or the final layer."""

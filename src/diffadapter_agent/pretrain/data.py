@@ -22,7 +22,8 @@ from navsim_bridge.facts import scene_facts
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import SceneLoader, load_split
 
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS, prompt_text, sample_from_agent_input
+from diffadapter_agent.model.backbone.prompt import prompt_text, sample_from_agent_input
+from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOT_TOKENS
 
 from .qa import PLANNER_SETS, conversation, frame_qa, slot_bins
 

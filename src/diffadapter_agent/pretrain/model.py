@@ -21,7 +21,7 @@ from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForCondi
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
 from diffadapter_agent.model.backbone.processor import ImageOnlyQwen3VLProcessor
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS
+from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOT_TOKENS
 from diffadapter_agent.model.backbone.tiny import _CORPUS, CHAT_TEMPLATE, SPECIAL_TOKENS, _special_ids
 
 from .qa import PLANNER_SETS, QUESTION_SETS, corpus

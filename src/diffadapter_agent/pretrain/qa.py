@@ -27,7 +27,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SLOT_BINS, SYSTEM_PROMPT
+from diffadapter_agent.model.backbone.prompt import IMAGE_PLACEHOLDER, SYSTEM_PROMPT
+from diffadapter_agent.model.backbone.slots import NO_LEAD_BIN, SLOTS, value_bin
 
 # (question type, question text), asked in this order
 QUESTIONS: Tuple[Tuple[str, str], ...] = (
@@ -58,43 +59,6 @@ QUESTION_SETS: Dict[str, Tuple[str, ...]] = {
 }
 # question sets asked after the planner's prompt with its scene slots (the others: after the image alone)
 PLANNER_SETS = ("slots",)
-
-# Scene slots: what the "slots" set teaches at each `SLOT_TOKENS` position, as one of the `BIN_TOKENS` (both in
-# `backbone.prompt`). A signed quantity gets bins 0..SLOT_BINS - 2 over [-range, +range] with edges range * t|t|
-# (t evenly spaced in [-1, 1]: finest near 0), values beyond the range in the end bins; the gap gets SLOT_BINS - 1
-# even bins over [0, range]; the last bin, SLOT_BINS - 1, is "no lead vehicle" for both lead slots.
-# (name, unit, kind, range): kind "y" / "heading" read `SceneFacts.route_ahead` (the route's lane centre at
-# `navsim_bridge.facts.ROUTE_AHEAD`, ego frame, + left), "gap" / "closing" the lead vehicle
-SLOTS: Tuple[Tuple[str, str, str, float], ...] = (
-    tuple((f"lane centre y at {d} m", "m", "y", r) for d, r in zip((5, 10, 20, 30, 40), (2.0, 4.0, 8.0, 14.0, 20.0)))
-    + tuple((f"lane centre heading at {d} m", "rad", "heading", r)
-            for d, r in zip((5, 10, 20, 30, 40), (0.2, 0.35, 0.6, 0.9, 1.2)))
-    + (("lead gap", "m", "gap", 60.0), ("lead closing speed", "m/s", "closing", 8.0)))
-NO_LEAD_BIN = SLOT_BINS - 1
-
-
-def slot_edges(kind: str, limit: float) -> np.ndarray:
-    """(SLOT_BINS,) bin edges of a slot (SLOT_BINS - 1 bins; see `SLOTS`)."""
-    if kind == "gap":
-        return np.linspace(0.0, limit, SLOT_BINS)
-    t = np.linspace(-1.0, 1.0, SLOT_BINS)
-    return limit * t * np.abs(t)
-
-
-def value_bin(kind: str, limit: float, value: float) -> int:
-    """The bin of `value` in a slot (the end bins take what lies beyond the range)."""
-    if kind == "gap":
-        return int(np.clip(value / limit * (SLOT_BINS - 1), 0, SLOT_BINS - 2))
-    return int(np.clip(np.searchsorted(slot_edges(kind, limit), value) - 1, 0, SLOT_BINS - 2))
-
-
-def bin_value(kind: str, limit: float, index: int) -> Optional[float]:
-    """The centre of bin `index` of a slot (None for the no-lead bin of a lead slot)."""
-    if index >= SLOT_BINS - 1:
-        return None
-    edges = slot_edges(kind, limit)
-    return float((edges[index] + edges[index + 1]) / 2)
-
 
 def slot_bins(facts) -> List[int]:
     """The bin index of every slot (`SLOTS` order) from a `SceneFacts` with `route_ahead`."""

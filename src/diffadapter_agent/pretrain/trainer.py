@@ -20,11 +20,11 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS
+from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOTS, bin_value
 
 from .data import encode_batch, majority_answers, slot_positions
 from .model import MiniVLMConfig, build_mini_vlm
-from .qa import NUMERIC_FIELDS, SLOTS, bin_value, parse_numbers
+from .qa import NUMERIC_FIELDS, parse_numbers
 
 
 @dataclass(frozen=True)

@@ -36,15 +36,13 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from diffadapter_agent.model.backbone.slots import SLOT_TOKENS, has_scene_slots
 from pdms.se2 import global_to_local
 
 COMMANDS = ("turn left", "go straight", "turn right", "unknown")
 HISTORY_DT = 0.5  # [s] NAVSIM history spacing (2 Hz)
 SYSTEM_PROMPT = "You are a driving assistant that plans safe and accurate trajectories."
 IMAGE_PLACEHOLDER = "<|vision_start|><|image_pad|><|vision_end|>"
-SLOT_TOKENS = tuple(f"<|slot_{i}|>" for i in range(12))  # scene slots in order; pretrain.qa.SLOTS: what each holds
-SLOT_BINS = 20
-BIN_TOKENS = tuple(f"<|bin_{i}|>" for i in range(SLOT_BINS))  # a slot's answer: one of these (pretrain.qa: bin meaning)
 SLOT_LINE = "Scene: " + "".join(SLOT_TOKENS)
 
 
@@ -111,14 +109,6 @@ def command_text(command: np.ndarray) -> str:
 def _fmt(values: np.ndarray) -> str:
     # round first and add 0.0 so that -0.001 and -0.0 print as 0.00
     return ", ".join(f"{round(float(v), 2) + 0.0:.2f}" if np.isfinite(v) else "n/a" for v in values)
-
-
-def has_scene_slots(tokenizer: Any) -> bool:
-    """Whether `tokenizer` holds every scene-slot and answer-bin token (then the prompt ends with `SLOT_LINE`)."""
-    if tokenizer is None:
-        return False
-    vocab = tokenizer.get_vocab()
-    return all(token in vocab for token in SLOT_TOKENS + BIN_TOKENS)
 
 
 def prompt_text(sample: PlanningSample, slots: bool = False) -> str:

@@ -37,7 +37,7 @@ from torch import nn
 from transformers import AutoConfig, Qwen2_5_VLForConditionalGeneration, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from diffadapter_agent.model.backbone.processor import load_processor
-from diffadapter_agent.model.backbone.prompt import BIN_TOKENS, SLOT_TOKENS, has_scene_slots
+from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOT_TOKENS, has_scene_slots
 from diffadapter_agent.model.checkpoint import key_problems
 from diffadapter_agent.model.config import resolve_dtype
 

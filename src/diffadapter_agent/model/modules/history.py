@@ -22,9 +22,10 @@ is embedded by f_stat: Linear - SiLU - Linear and added before the output block:
 
 so the speed reaches g_t as a number instead of only through the (LayerNorm-ed) pose tokens.
 
-Extension, not in the paper (`DiffAdapterConfig.slot_readout`, default off; docs/mini-vlm.md): the frozen VLM's
-answer at each of its S scene slots, a distribution a (B, S, V) over V answer bins, is embedded by f_slot:
-Linear - SiLU - Linear of the flattened (B, S·V) probabilities and added in the same place:
+Extension, not in the paper (`DiffAdapterConfig.slot_readout`, default off; docs/mini-vlm.md): what the frozen
+VLM states at its scene slots, as numbers a (B, F) (`backbone.slots.stated_values`: each slot's expected value in
+units of its range, and the probability of no lead vehicle), is embedded by f_slot: Linear - SiLU - Linear and
+added in the same place:
 
     v    = u_bar + f_temp(u_bar) [+ f_stat(e · STATUS_SCALE)] + f_slot(a)
 
@@ -32,7 +33,7 @@ so what the VLM states about the road and the lead vehicle reaches every adapter
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Optional
 
 import torch
 from torch import nn
@@ -69,12 +70,12 @@ def history_descriptor(poses: torch.Tensor, valid: torch.Tensor, rho: Optional[t
 class HistoryEncoder(nn.Module):
     """(poses (B, T, 3), valid (B, T), rho (B,) | None, status (B, 8) | None) -> g_t (B, D).
 
-    `use_status=True` adds f_stat (the ego-status extension above); `status` is then required. `slot_shape` (S, V)
-    adds f_slot (the slot-readout extension); `slot_answers` (B, S, V) is then required.
+    `use_status=True` adds f_stat (the ego-status extension above); `status` is then required. `slot_dim` F > 0
+    adds f_slot (the slot-readout extension); `slots` (B, F) is then required.
     """
 
     def __init__(self, hidden_size: int, mlp_ratio: float = 1.0, init_std: float = 0.02, use_status: bool = False,
-                 slot_shape: Optional[Tuple[int, int]] = None):
+                 slot_dim: int = 0):
         super().__init__()
         inner = max(1, int(round(hidden_size * mlp_ratio)))
         self.proj = nn.Linear(DESCRIPTOR_DIM, hidden_size)
@@ -86,16 +87,15 @@ class HistoryEncoder(nn.Module):
         self.f_out = nn.Sequential(nn.Linear(hidden_size, inner), nn.GELU(), nn.Linear(inner, hidden_size))
         self.f_stat = (nn.Sequential(nn.Linear(STATUS_DIM, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
                        if use_status else None)
-        self.slot_shape = None if slot_shape is None else (int(slot_shape[0]), int(slot_shape[1]))
-        self.f_slot = (nn.Sequential(nn.Linear(self.slot_shape[0] * self.slot_shape[1], inner), nn.SiLU(),
-                                     nn.Linear(inner, hidden_size))
-                       if self.slot_shape is not None else None)
+        self.slot_dim = int(slot_dim)
+        self.f_slot = (nn.Sequential(nn.Linear(self.slot_dim, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
+                       if self.slot_dim > 0 else None)
         init_linear_(self, init_std)
         nn.init.normal_(self.temporal_conv.weight, std=init_std)
         nn.init.zeros_(self.temporal_conv.bias)
 
     def forward(self, poses: torch.Tensor, valid: torch.Tensor, rho: Optional[torch.Tensor] = None,
-                status: Optional[torch.Tensor] = None, slot_answers: Optional[torch.Tensor] = None) -> torch.Tensor:
+                status: Optional[torch.Tensor] = None, slots: Optional[torch.Tensor] = None) -> torch.Tensor:
         dtype = self.proj.weight.dtype
         valid = valid.bool()
         r = history_descriptor(poses.to(dtype), valid, None if rho is None else rho.to(dtype))  # (B, T, 7)
@@ -112,9 +112,9 @@ class HistoryEncoder(nn.Module):
             scale = torch.tensor(STATUS_SCALE, dtype=dtype, device=v.device)  # (8,)
             v = v + self.f_stat(status.to(device=v.device, dtype=dtype) * scale)
         if self.f_slot is not None:
-            want = (poses.shape[0],) + self.slot_shape
-            if slot_answers is None or tuple(slot_answers.shape) != want:
-                got = None if slot_answers is None else tuple(slot_answers.shape)
-                raise ValueError(f"slot_readout needs the slot answers of shape {want}, got {got}")
-            v = v + self.f_slot(slot_answers.to(device=v.device, dtype=dtype).flatten(1))
+            if slots is None or tuple(slots.shape) != (poses.shape[0], self.slot_dim):
+                got = None if slots is None else tuple(slots.shape)
+                raise ValueError(f"slot_readout needs the stated slot values of shape ({poses.shape[0]}, "
+                                 f"{self.slot_dim}), got {got}")
+            v = v + self.f_slot(slots.to(device=v.device, dtype=dtype))
         return v + self.f_out(self.out_norm(v))
