@@ -17,8 +17,10 @@ a learning rate of 2e-3 rather than 1e-5, a short warm-up, wider adapters than `
 (bottleneck 128), the frozen condition kept in memory (`--memo-condition`), which is exact and makes an
 epoch ~20x cheaper on a CPU, and the current ego status given to the history encoder as numbers
 (`ego_status_input=True`, an extension beyond the paper, docs/model.md): neither the toy VLM nor the mini-VLM was
-taught to read the speed from the prompt text. Like the MLP baseline, the agent trains on all navtrain scenes (no
-logs held out for a validation loss).
+taught to read the speed from the prompt text. On a backbone with scene slots (the shipped mini-VLM) the history
+encoder also reads what the frozen VLM states there, as numbers (`slot_readout=True`, an extension beyond the
+paper, docs/model.md); both DiffAdapter runs get it. Like the MLP baseline, the agent trains on all navtrain
+scenes (no logs held out for a validation loss).
 """
 from __future__ import annotations
 
@@ -42,6 +44,8 @@ from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 from pdms.parallel import die_with_parent
 
 from .agent.baselines import EgoStatusMLPAgent, ego_status_training_data, fit_ego_status_mlp
+from .model.backbone.processor import load_processor
+from .model.backbone.slots import has_scene_slots
 from .pretrain import shipped_model_dir
 from .training.sft import TrainConfig, train
 
@@ -82,6 +86,9 @@ class DemoConfig:
     num_late_layers: int = 2  # K
     history_scale: float = 0.1  # history x, y in units of 10 m for the history encoder (see DiffAdapterAgent)
     ego_status_input: bool = True  # current velocity/acceleration/command as numbers into g_t (not in the paper)
+    # what the frozen VLM states at its scene slots, as numbers into g_t (not in the paper; docs/model.md); None: on
+    # when the backbone's tokenizer has the slots (the shipped mini-VLM), off otherwise
+    slot_readout: Optional[bool] = None
     # share of navtrain logs held out for a validation loss; 0: the agent trains on all navtrain scenes, as the MLP
     val_fraction: float = 0.0
     mlp_epochs: int = 200
@@ -129,14 +136,23 @@ def write_world_stage(cfg: DemoConfig, data_root: Path) -> None:
 def agent_settings(cfg: DemoConfig, interface: str = "inside", model: Optional[Mapping[str, Any]] = None) -> dict:
     """`DiffAdapterAgent` keyword arguments of the demo's agents; `model` overrides `DiffAdapterConfig` fields (the
     paper's ablation switches, scripts of the studies: `diffadapter_agent.paper_trends`)."""
+    backbone = resolve_backbone(cfg.backbone)
+    slots = cfg.slot_readout if cfg.slot_readout is not None else backbone_has_slots(backbone)
     model = {"adapter_dim": cfg.adapter_dim, "history_mlp_ratio": cfg.history_mlp_ratio,
              "num_late_layers": cfg.num_late_layers, "ego_status_input": cfg.ego_status_input,
-             "interface": interface, **dict(model or {})}
+             "slot_readout": slots, "interface": interface, **dict(model or {})}
     settings = {"seed": cfg.seed, "history_scale": cfg.history_scale, "model": model}
     if cfg.backbone != "tiny":
         model.update(adapter_heads=4, timestep_embed_dim=32)  # DiffAdapterConfig.tiny()'s, not the 8B paper's
-        settings["backbone"] = resolve_backbone(cfg.backbone)
+        settings["backbone"] = backbone
     return settings
+
+
+def backbone_has_slots(backbone: str) -> bool:
+    """Whether a backbone ("tiny" or a local model directory) has the scene-slot tokens in its tokenizer."""
+    if backbone == "tiny" or not Path(backbone).is_dir():
+        return False
+    return has_scene_slots(load_processor(backbone, local_files_only=True).tokenizer)
 
 
 def train_agent_stage(cfg: DemoConfig, data_root: Path, run_dir: Path, interface: str = "inside",
@@ -292,6 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=d.workers, help="processes for the world, the evaluation and, on a pretrained backbone, the two trainings "
                         "side by side (default: %(default)s)")
     p.add_argument("--plots", type=int, default=d.plots, help="BEV pictures of the K best/worst scenes (default: 2)")
+    p.add_argument("--no-slot-readout", action="store_true",
+                   help="do not read the VLM's scene-slot answers into g_t (default: read them when it has slots)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -301,7 +319,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, backbone=args.backbone,
                          train_steps=args.train_steps, batch_size=args.batch_size, lr=args.lr,
-                         workers=args.workers, plots=args.plots, progress=False if args.no_progress else None)
+                         workers=args.workers, plots=args.plots, progress=False if args.no_progress else None,
+                         slot_readout=False if args.no_slot_readout else None)
         run_demo(cfg)
     except KeyboardInterrupt:
         print("diffadapter-demo: interrupted; run it again to continue where it stopped", file=sys.stderr)

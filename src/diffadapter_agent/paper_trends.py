@@ -193,7 +193,7 @@ def runs_of(names: Sequence[str], k_values: Sequence[int], reference_k: int) -> 
         runs["outside_late"] = Run("outside_late", model={"interface": "outside_late"})
     if "ablation" in names:
         runs["no_adapter_history"] = Run("no_adapter_history", model={
-            "use_adapters": False, "use_history_encoder": False, "ego_status_input": False})
+            "use_adapters": False, "use_history_encoder": False, "ego_status_input": False, "slot_readout": False})
     if "diffgrpo" in names:
         runs["diffgrpo"] = Run("diffgrpo", kind="rft", source=REFERENCE)
     if "k_sweep" in names:

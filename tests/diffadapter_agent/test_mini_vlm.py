@@ -68,11 +68,12 @@ def test_pretraining_replays_the_shipped_runs_first_losses(tmp_path):
     logs = sorted({scene.split("/")[0] for row in rows for scene in row["scenes"]})
     indices = sorted({int(name.split("-")[2]) for name in logs})  # synth-<seed>-<index>-<layout>
     root = tmp_path / "world"
-    assert world["signals"] == "fixed-time"  # the world rule the shipped run was made with
+    assert (world["signals"], model_cfg.questions) == ("clearance", "slots")  # the shipped run's world and QA
     manifest = write_world(root, pretrain_world_config(world["seed"], world["scenes"], workers=2,
                                                        only_logs=indices, signals=world["signals"]))
     assert sorted(entry["log_name"] for entry in manifest["logs"]) == logs
-    records = {f"{rec['log_name']}/{rec['token']}": rec for rec in scene_records(str(root), "navtrain")}
+    records = {f"{rec['log_name']}/{rec['token']}": rec
+               for rec in scene_records(str(root), "navtrain", model_cfg.questions)}
     by_index = {}
     for row in rows:
         drawn = batch_indices(cfg.seed, row["step"], shipped["records"], cfg.batch_size)

@@ -91,9 +91,9 @@ def test_slot_readout_reaches_g_t_only_and_every_path_agrees(backbone):
 
     model = make_model(backbone)
     plain = make_model(backbone, slot_readout=False)
-    assert plain.history_encoder.f_slot is None and not any("f_slot" in k for k in plain.trainable_state_dict())
+    assert plain.history_encoder.f_stat is None and not any("f_stat" in k for k in plain.trainable_state_dict())
     extra = model.num_trainable_parameters() - plain.num_trainable_parameters()
-    assert extra == sum(p.numel() for p in model.history_encoder.f_slot.parameters())
+    assert extra == sum(p.numel() for p in model.history_encoder.f_stat.parameters())
     assert extra == (STATED_DIM + 1) * 56 + (56 + 1) * 32  # 1.75 x 32 = 56 inner units
     feats = build_features(random_planning_samples(3, seed=5), backbone.processor, backbone)
     cache = model.encode_condition(feats)
@@ -114,6 +114,13 @@ def test_slot_readout_reaches_g_t_only_and_every_path_agrees(backbone):
     gen = torch.Generator().manual_seed(1)
     x, s = torch.randn(6, 8, 3, generator=gen), torch.randint(0, 100, (6,), generator=gen)
     torch.testing.assert_close(model.predict_eps(stacked, x, s), model.predict_eps(cache, x, s))
+    # with the ego-status extension both go into one f_stat: its first layer reads the 8 + 14 numbers together
+    both = make_model(backbone, ego_status_input=True)
+    assert both.history_encoder.f_stat[0].in_features == 8 + STATED_DIM
+    g = both.encode_condition(feats).history
+    assert not torch.allclose(both.encode_history(feats, flipped), g)
+    faster = dataclasses.replace(feats, ego_status=feats.ego_status + torch.tensor([3.0, 0, 0, 0, 0, 0, 0, 0]))
+    assert not torch.allclose(both.encode_history(faster, cache.slot_answers), g)
     mixed = [cache.unbatch()[0], reference.unbatch()[1]]
     with pytest.raises(ValueError, match="some parts carry slot answers"):
         type(cache).stack(mixed)
@@ -126,6 +133,18 @@ def test_slot_readout_needs_slots_and_the_history_encoder():
     with pytest.raises(ValueError, match="use_history_encoder"):
         DiffAdapterConfig.tiny(slot_readout=True, use_history_encoder=False)
     assert DiffAdapterConfig().slot_readout is False
+
+
+def test_the_demo_reads_the_slots_of_a_backbone_that_has_them(backbone, tmp_path):
+    from diffadapter_agent.demo import DemoConfig, agent_settings
+
+    backbone.vlm.save_pretrained(tmp_path / "vlm")
+    backbone.processor.save_pretrained(tmp_path / "vlm")
+    assert agent_settings(DemoConfig(backbone="mini"))["model"]["slot_readout"] is True  # the shipped mini-VLM
+    assert agent_settings(DemoConfig(backbone=str(tmp_path / "vlm")))["model"]["slot_readout"] is True
+    assert agent_settings(DemoConfig(backbone="tiny"))["model"]["slot_readout"] is False
+    off = DemoConfig(backbone="mini", slot_readout=False)
+    assert agent_settings(off)["model"]["slot_readout"] is False
 
 
 def _input(speed, seed):
@@ -153,7 +172,7 @@ def test_agent_trains_saves_and_reloads_with_the_slot_readout(backbone, tmp_path
     loss = agent.compute_loss(batch, {"trajectory": torch.zeros(2, 8, 3)}, {})
     loss.backward()
     # in the graph (a fresh adapter is the identity, so the first gradients reach W_up alone)
-    assert all(p.grad is not None for p in agent.model.history_encoder.f_slot.parameters())
+    assert all(p.grad is not None for p in agent.model.history_encoder.f_stat.parameters())
     frozen = agent.frozen_condition(batch)
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     torch.testing.assert_close(agent.denoising_loss(batch, torch.zeros(2, 8, 3), gen(), frozen=frozen),

@@ -17,9 +17,9 @@ Stages, each kept under ``--out`` and resumed when the command runs again:
 
 ``--eval-data-root ROOT`` measures the same on another root's ``--eval-split`` (e.g. the demo world's navtest)
 and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
-output with its defaults (docs/mini-vlm.md)::
+output with its defaults (docs/mini-vlm.md; the world's writers and the torch threads set only the speed)::
 
-    diffadapter-pretrain-vlm --out mini-vlm-pretrain
+    diffadapter-pretrain-vlm --out mini-vlm-pretrain --workers 2 --threads 2
 """
 from __future__ import annotations
 
@@ -42,9 +42,10 @@ from .qa import QUESTION_SETS
 from .trainer import PretrainConfig, answer_accuracy, pretrain
 
 WORLD_SEED = 1000
-WORLD_SCENES = 2000
+WORLD_SCENES = 8000
 WORLD_FRAMES_PER_LOG = 20
-WORLD_SIGNALS = "fixed-time"  # the shipped mini-VLM's world predates the "clearance" signal rule
+WORLD_SIGNALS = "clearance"
+QUESTIONS = "slots"  # the shipped mini-VLM's question set
 
 
 def pretrain_world_config(seed: int, scenes: int, workers: int = 1, only_logs=None, signals: str = WORLD_SIGNALS):
@@ -128,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-scenes", type=int, default=WORLD_SCENES, help="scenes of the pretraining world (default: %(default)s)")
     p.add_argument("--world-signals", choices=SIGNAL_RULES, default=WORLD_SIGNALS,
                    help="signal rule of the pretraining world (default: %(default)s, the shipped run's)")
-    p.add_argument("--questions", choices=sorted(QUESTION_SETS), default="binned",
+    p.add_argument("--questions", choices=sorted(QUESTION_SETS), default=QUESTIONS,
                    help="QA set taught: binned (closed answers after the image), numeric (adds the route's lane "
                    "centre ahead and the lead's gap and closing speed as numbers) or slots (the binned questions "
                    "after the planner's own prompt, whose 12 scene-slot tokens are taught those numbers as bins) "

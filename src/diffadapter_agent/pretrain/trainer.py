@@ -29,7 +29,7 @@ from .qa import NUMERIC_FIELDS, parse_numbers
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    steps: int = 2400  # optimizer steps
+    steps: int = 4800  # optimizer steps
     batch_size: int = 8  # frames per step
     lr: float = 2e-3  # peak learning rate (AdamW)
     min_lr: float = 1e-4  # cosine floor

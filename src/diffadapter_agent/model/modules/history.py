@@ -22,14 +22,13 @@ is embedded by f_stat: Linear - SiLU - Linear and added before the output block:
 
 so the speed reaches g_t as a number instead of only through the (LayerNorm-ed) pose tokens.
 
-Extension, not in the paper (`DiffAdapterConfig.slot_readout`, default off; docs/mini-vlm.md): what the frozen
-VLM states at its scene slots, as numbers a (B, F) (`backbone.slots.stated_values`: each slot's expected value in
-units of its range, and the probability of no lead vehicle), is embedded by f_slot: Linear - SiLU - Linear and
-added in the same place:
+Extension, not in the paper (`DiffAdapterConfig.slot_readout`, default off; docs/model.md): what the frozen VLM
+states at its scene slots, as numbers a (B, F) (`backbone.slots.stated_values`: each slot's expected value in
+units of its range, and the probability of no lead vehicle), joins the ego status at f_stat's input:
 
-    v    = u_bar + f_temp(u_bar) [+ f_stat(e · STATUS_SCALE)] + f_slot(a)
+    v    = u_bar + f_temp(u_bar) + f_stat([e · STATUS_SCALE, a])          (either part alone without the other)
 
-so what the VLM states about the road and the lead vehicle reaches every adapter through g_t.
+one MLP over both, so the first layer can already combine the speed with where the road goes.
 """
 from __future__ import annotations
 
@@ -70,8 +69,8 @@ def history_descriptor(poses: torch.Tensor, valid: torch.Tensor, rho: Optional[t
 class HistoryEncoder(nn.Module):
     """(poses (B, T, 3), valid (B, T), rho (B,) | None, status (B, 8) | None) -> g_t (B, D).
 
-    `use_status=True` adds f_stat (the ego-status extension above); `status` is then required. `slot_dim` F > 0
-    adds f_slot (the slot-readout extension); `slots` (B, F) is then required.
+    `use_status=True` (the ego-status extension above) gives f_stat the status, `status` is then required;
+    `slot_dim` F > 0 (the slot-readout extension) gives it the slot values, `slots` (B, F) is then required.
     """
 
     def __init__(self, hidden_size: int, mlp_ratio: float = 1.0, init_std: float = 0.02, use_status: bool = False,
@@ -85,11 +84,11 @@ class HistoryEncoder(nn.Module):
                                     nn.Linear(inner, hidden_size))
         self.out_norm = nn.LayerNorm(hidden_size)
         self.f_out = nn.Sequential(nn.Linear(hidden_size, inner), nn.GELU(), nn.Linear(inner, hidden_size))
-        self.f_stat = (nn.Sequential(nn.Linear(STATUS_DIM, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
-                       if use_status else None)
+        self.use_status = bool(use_status)
         self.slot_dim = int(slot_dim)
-        self.f_slot = (nn.Sequential(nn.Linear(self.slot_dim, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
-                       if self.slot_dim > 0 else None)
+        numbers = STATUS_DIM * self.use_status + self.slot_dim  # f_stat's input width
+        self.f_stat = (nn.Sequential(nn.Linear(numbers, inner), nn.SiLU(), nn.Linear(inner, hidden_size))
+                       if numbers else None)
         init_linear_(self, init_std)
         nn.init.normal_(self.temporal_conv.weight, std=init_std)
         nn.init.zeros_(self.temporal_conv.bias)
@@ -104,17 +103,20 @@ class HistoryEncoder(nn.Module):
         u = u + self.temporal_conv(u.transpose(1, 2)).transpose(1, 2)  # u~
         pooled = (u * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)  # (B, D)
         v = pooled + self.f_temp(pooled)
-        if self.f_stat is not None:
+        numbers = []  # f_stat's input parts, (B, 8) and (B, F)
+        if self.use_status:
             if status is None or status.shape != (poses.shape[0], STATUS_DIM):
                 got = None if status is None else tuple(status.shape)
                 raise ValueError(f"ego_status_input needs the ego status of shape ({poses.shape[0]}, {STATUS_DIM}), "
                                  f"got {got}")
             scale = torch.tensor(STATUS_SCALE, dtype=dtype, device=v.device)  # (8,)
-            v = v + self.f_stat(status.to(device=v.device, dtype=dtype) * scale)
-        if self.f_slot is not None:
+            numbers.append(status.to(device=v.device, dtype=dtype) * scale)
+        if self.slot_dim:
             if slots is None or tuple(slots.shape) != (poses.shape[0], self.slot_dim):
                 got = None if slots is None else tuple(slots.shape)
                 raise ValueError(f"slot_readout needs the stated slot values of shape ({poses.shape[0]}, "
                                  f"{self.slot_dim}), got {got}")
-            v = v + self.f_slot(slots.to(device=v.device, dtype=dtype))
+            numbers.append(slots.to(device=v.device, dtype=dtype))
+        if numbers:
+            v = v + self.f_stat(torch.cat(numbers, dim=-1))
         return v + self.f_out(self.out_norm(v))
