@@ -2,7 +2,7 @@
 
 1. writes the synthetic world (OpenScene logs, rendered CAM_F0 JPEGs, nuPlan GPKG maps, navtrain / navtest);
 2. trains DiffAdapterVLA on a frozen VLM (`--backbone`: by default `mini`, the shipped mini driving-VLM that
-   `diffadapter-pretrain-vlm` pretrained on a synthetic world of its own seed, K = 2 of its 6 layers; `tiny`, the
+   `diffadapter-pretrain-vlm` pretrained on a synthetic world of its own seed, K = 3 of its 6 layers; `tiny`, the
    randomly initialised toy Qwen3-VL of the unit tests; or a model directory) on synthetic navtrain with
    `diffadapter-train`'s loop; on a pretrained VLM also the same model with the paper's final-cache interface
    (`interface="final_only"`: the adapters outside the VLM, all reading its final layer), side by side in a
@@ -83,7 +83,7 @@ class DemoConfig:
     warmup_steps: int = 50
     adapter_dim: int = 128  # DiffAdapter bottleneck of the tiny agent (DiffAdapterConfig.tiny() has 32)
     history_mlp_ratio: float = 2.0  # history-encoder MLP width, x the VLM hidden size (64)
-    num_late_layers: int = 2  # K
+    num_late_layers: int = 3  # K
     history_scale: float = 0.1  # history x, y in units of 10 m for the history encoder (see DiffAdapterAgent)
     ego_status_input: bool = True  # current velocity/acceleration/command as numbers into g_t (not in the paper)
     # what the frozen VLM states at its scene slots, as numbers into g_t (not in the paper; docs/model.md); None: on

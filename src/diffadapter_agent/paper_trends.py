@@ -9,8 +9,8 @@ JSON summary) with the paper's numbers beside ours:
               same navtrain: not a paper table, the embedded default's goal (>= 5 PDMS above it, interval > 0)
   ablation    no DiffAdapter + no history encoder vs the full model            (paper 58.2 -> 86.9)
   interfaces  final-cache < late-layer conditions outside < inside the VLM     (paper 80.2 < 85.2 < 86.9)
-  k_sweep     K late layers (reference: K = 2 of the mini-VLM's 6 layers, a third of its depth as the paper's
-              K = 12 of 36, its best)
+  k_sweep     K late layers (reference: the demo's K = 3 of the mini-VLM's 6 layers; the paper's best is
+              K = 12 of 36)
   denoising   1 / 5 / 10 deterministic steps on the full model's checkpoint    (paper 1.92 / 87.00 / 87.07)
   diffgrpo    DiffGRPO from the full model (SFT), with the camera              (paper 88.3 -> 90.3)
 
