@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_checks import assert_trains_memoises_and_round_trips
 from diffadapter_agent.agent import DiffAdapterAgent
 from diffadapter_agent.agent.processor import decode_pixels, encode_pixels, scene_noise_seed, scene_noise_seeds
 from diffadapter_agent.model.checkpoint import CheckpointError
@@ -125,20 +126,9 @@ def test_ego_status_option_trains_on_the_status_features_and_round_trips(agent, 
     extended.initialize()
     extended.set_normalizer(agent.normalizer)
     batch = extended.collate([extended.build_features(_input(s, i)) for i, s in enumerate((2.0, 6.0))])
-    extended.train()
-    loss = extended.compute_loss(batch, {"trajectory": torch.zeros(2, 8, 3)}, {})
-    loss.backward()
-    assert all(p.grad is not None for p in extended.model.history_encoder.f_stat.parameters())
-    frozen = extended.frozen_condition(batch)
-    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    torch.testing.assert_close(extended.denoising_loss(batch, torch.zeros(2, 8, 3), gen(), frozen=frozen),
-                               extended.denoising_loss(batch, torch.zeros(2, 8, 3), gen()))
-    extended.eval()
-    path = extended.save_checkpoint(tmp_path / "ckpt")
-    loaded = DiffAdapterAgent(checkpoint_path=str(path), seed=3)
-    loaded.initialize()
+    loaded = assert_trains_memoises_and_round_trips(extended, batch, extended.model.history_encoder.f_stat,
+                                                    _input(), tmp_path)
     assert loaded.model.config.ego_status_input is True
-    np.testing.assert_array_equal(loaded.compute_trajectories([_input()]), extended.compute_trajectories([_input()]))
 
 
 def test_checkpoint_from_before_a_model_option_existed_loads_with_its_default(agent, tmp_path):

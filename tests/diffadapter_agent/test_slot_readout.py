@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_checks import assert_trains_memoises_and_round_trips
 from diffadapter_agent.model.backbone import QwenVLBackbone, build_features
 from diffadapter_agent.model.backbone.slots import (BIN_TOKENS, NO_LEAD_BIN, SLOT_TOKENS, SLOTS, STATED_DIM, bin_value,
                                                     stated_values)
@@ -168,19 +169,6 @@ def test_agent_trains_saves_and_reloads_with_the_slot_readout(backbone, tmp_path
     targets[:, :, 0] = torch.linspace(0.5, 4, 8) * torch.linspace(0, 10, 8)[:, None]
     agent.set_normalizer(fit_pose_normalizer(targets + 0.1 * torch.randn(8, 8, 3)))
     batch = agent.collate([agent.build_features(_input(s, i)) for i, s in enumerate((2.0, 6.0))])
-    agent.train()
-    loss = agent.compute_loss(batch, {"trajectory": torch.zeros(2, 8, 3)}, {})
-    loss.backward()
-    # in the graph (a fresh adapter is the identity, so the first gradients reach W_up alone)
-    assert all(p.grad is not None for p in agent.model.history_encoder.f_stat.parameters())
-    frozen = agent.frozen_condition(batch)
-    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    torch.testing.assert_close(agent.denoising_loss(batch, torch.zeros(2, 8, 3), gen(), frozen=frozen),
-                               agent.denoising_loss(batch, torch.zeros(2, 8, 3), gen()))
-    agent.eval()
-    path = agent.save_checkpoint(tmp_path / "ckpt")
-    loaded = DiffAdapterAgent(checkpoint_path=str(path), seed=1)
-    loaded.initialize()
+    loaded = assert_trains_memoises_and_round_trips(agent, batch, agent.model.history_encoder.f_stat,
+                                                    _input(4.0, 7), tmp_path)
     assert loaded.model.config.slot_readout is True
-    np.testing.assert_array_equal(loaded.compute_trajectories([_input(4.0, 7)]),
-                                  agent.compute_trajectories([_input(4.0, 7)]))
