@@ -27,6 +27,7 @@ reference) is trained once.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -40,6 +41,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 from navsim_bridge.compare import pooled, read_scores, split_logs
 
 from .demo import DemoConfig, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
+from .model.checkpoint import directory_checksum
 
 STUDIES = ("baseline", "ablation", "interfaces", "k_sweep", "denoising", "diffgrpo")
 MLP = "ego_status_mlp"  # the baseline study's reference run
@@ -327,7 +329,8 @@ def run_settings(cfg: TrendsConfig, run: Run, seed: int) -> dict:
     if run.kind == "mlp":  # the ego-status MLP reads neither the backbone nor the SFT recipe
         return {"seed": seed, "kind": run.kind, **world, "mlp": {"epochs": d.mlp_epochs, "lr": d.mlp_lr}}
     settings = {"seed": seed, "kind": run.kind, "model": dict(run.model), "sampler_steps": run.sampler_steps,
-                "source": run.source, "backbone": d.backbone, **world,
+                "source": run.source, "backbone": d.backbone, "backbone_sha256": backbone_checksum(d.backbone),
+                "slot_readout": d.slot_readout, **world,
                 "sft": {"steps": d.train_steps, "batch_size": d.batch_size, "lr": d.lr, "min_lr": d.min_lr,
                         "warmup_steps": d.warmup_steps, "adapter_dim": d.adapter_dim, "K": d.num_late_layers,
                         "history_mlp_ratio": d.history_mlp_ratio, "history_scale": d.history_scale,
@@ -336,6 +339,15 @@ def run_settings(cfg: TrendsConfig, run: Run, seed: int) -> dict:
         settings["rft"] = {"epochs": cfg.rft_epochs, "steps": cfg.rft_steps, "scenes_per_step": cfg.rft_scenes_per_step,
                            "group_size": cfg.rft_group_size, "lr": cfg.rft_lr, "min_lr": cfg.rft_min_lr}
     return settings
+
+
+@functools.lru_cache(maxsize=None)
+def backbone_checksum(backbone: str) -> str:
+    """Which weights a run read: "tiny" (built from its config and seed), else the sha256 of the model directory's
+    files (`diffadapter-pretrain-vlm`'s checksum), so a study never reuses runs made over another pretrained VLM."""
+    if backbone == "tiny":
+        return "tiny"
+    return directory_checksum(Path(resolve_backbone(backbone)))
 
 
 def _write_json(path: Path, data: Any) -> None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from diffadapter_agent.pretrain import SHIPPED_DIR, shipped_model_dir
-from diffadapter_agent.pretrain.cli import directory_checksum
+from diffadapter_agent.model.checkpoint import directory_checksum
 from world_fixtures import small_synth_world  # noqa: F401 (the shared fixture)
 
 SHIPPED_LOSSES = SHIPPED_DIR.parent / "mini_vlm_losses.jsonl"

@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from diffadapter_agent import paper_trends as pt
-from diffadapter_agent.demo import DemoConfig
+from diffadapter_agent.demo import DemoConfig, resolve_backbone
 
 
 @pytest.mark.parametrize("low, high, expected, logs, result", [
@@ -144,6 +145,24 @@ def test_mlp_settings_ignore_the_sft_recipe_and_agent_settings_do_not(tmp_path):
     bigger = replace(cfg, demo=replace(cfg.demo, scenes=20))
     assert pt.run_settings(cfg, mlp, 3) != pt.run_settings(bigger, mlp, 3)  # another world: train it again
     assert pt.run_settings(cfg, mlp, 3) != pt.run_settings(cfg, mlp, 4)
+
+
+def test_agent_settings_name_the_backbone_weights_not_only_its_name(tmp_path):
+    """A study over another pretrained VLM (a retrained `mini`, say) never reuses runs made over the shipped one."""
+    cfg = _micro(tmp_path)
+    shipped = replace(cfg, demo=replace(cfg.demo, backbone="mini"))
+    copy = tmp_path / "retrained"
+    shutil.copytree(resolve_backbone("mini"), copy)
+    same = replace(cfg, demo=replace(cfg.demo, backbone=str(copy)))
+    agent = pt.Run("full")
+    sha = pt.run_settings(shipped, agent, 3)["backbone_sha256"]
+    assert sha == (Path(pt.__file__).parent / "pretrain" / "mini_vlm.sha256").read_text().split()[0]
+    assert pt.run_settings(same, agent, 3)["backbone_sha256"] == sha  # the same files, wherever they are
+    config = json.loads((copy / "config.json").read_text())
+    config["text_config"]["rms_norm_eps"] = 2e-6
+    (copy / "config.json").write_text(json.dumps(config))
+    pt.backbone_checksum.cache_clear()
+    assert pt.run_settings(same, agent, 3)["backbone_sha256"] != sha
 
 
 def test_micro_baseline_study_trains_the_mlp_and_judges_the_goal(tmp_path):

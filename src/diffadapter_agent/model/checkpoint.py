@@ -246,6 +246,16 @@ def load_trainable_weights(module: torch.nn.Module, checkpoint: Checkpoint) -> N
 # ----------------------------------------------------------------------------------------------------- resuming
 
 
+def directory_checksum(directory: Path) -> str:
+    """sha256 over the sorted (relative name, file sha256) pairs of a directory's files: the checksum of a model
+    directory (`diffadapter-pretrain-vlm` records it; `diffadapter-paper-trends` keys its runs with it)."""
+    digest = hashlib.sha256()
+    for file in sorted(p for p in Path(directory).rglob("*") if p.is_file()):
+        digest.update(f"{file.relative_to(directory).as_posix()}\0{hashlib.sha256(file.read_bytes()).hexdigest()}\n"
+                      .encode())
+    return digest.hexdigest()
+
+
 def backbone_fingerprint(backbone: torch.nn.Module, *, legacy: bool = False) -> str:
     """Hash of a few frozen tensors: tells whether a checkpoint was trained on this very backbone.
 

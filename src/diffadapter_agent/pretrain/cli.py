@@ -24,7 +24,6 @@ output with its defaults (docs/mini-vlm.md; the world's writers and the torch th
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -36,6 +35,7 @@ from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 from navsim_bridge.synth.scenario import SIGNAL_RULES
 
 from ..model.backbone.processor import load_processor
+from ..model.checkpoint import directory_checksum
 from .data import read_records, scene_records, write_records
 from .model import MiniVLMConfig
 from .qa import QUESTION_SETS
@@ -72,15 +72,6 @@ def build_records(data_root: Path, splits: Sequence[str], path: Path, questions:
     records = [rec for split in splits for rec in scene_records(str(data_root), split, questions)]
     write_records(path, records)
     return records
-
-
-def directory_checksum(directory: Path) -> str:
-    """sha256 over the sorted (relative name, file sha256) pairs of a directory's files."""
-    digest = hashlib.sha256()
-    for file in sorted(p for p in Path(directory).rglob("*") if p.is_file()):
-        digest.update(f"{file.relative_to(directory).as_posix()}\0{hashlib.sha256(file.read_bytes()).hexdigest()}\n"
-                      .encode())
-    return digest.hexdigest()
 
 
 def evaluate_model(model_dir: Path, records: Sequence[dict], train_records: Sequence[dict], out: Path) -> dict:
