@@ -251,8 +251,12 @@ def directory_checksum(directory: Path) -> str:
     directory (`diffadapter-pretrain-vlm` records it; `diffadapter-paper-trends` keys its runs with it)."""
     digest = hashlib.sha256()
     for file in sorted(p for p in Path(directory).rglob("*") if p.is_file()):
-        digest.update(f"{file.relative_to(directory).as_posix()}\0{hashlib.sha256(file.read_bytes()).hexdigest()}\n"
-                      .encode())
+        file_digest = hashlib.sha256()
+        with open(file, "rb") as stream:  # streamed: an 8B model's shards are several GB each
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                file_digest.update(block)
+        file_sha = file_digest.hexdigest()
+        digest.update(f"{file.relative_to(directory).as_posix()}\0{file_sha}\n".encode())
     return digest.hexdigest()
 
 
