@@ -110,6 +110,16 @@ def paper_k_pdms(share: float) -> Optional[float]:
     return PAPER_K[ks[-1]]
 
 
+def paper_k_direction(k: int, reference_k: int, depth: int) -> str:
+    """The paper's direction of PDMS(K = k) - PDMS(K = reference_k) at the same shares of the depth: from its K
+    table where both shares are in it; outside it (below 4 or beyond 20 of 36) the paper's rise to K = 12 and its
+    decline after it are taken to go on, so the share farther from 12 of 36 is expected lower."""
+    ours, ref = paper_k_pdms(k / depth), paper_k_pdms(reference_k / depth)
+    if ours is None or ref is None:
+        ours, ref = -abs(k / depth - 12 / PAPER_DEPTH), -abs(reference_k / depth - 12 / PAPER_DEPTH)
+    return ">" if ours > ref else "<" if ours < ref else "="
+
+
 def k_run(k: int, reference_k: int) -> str:
     return REFERENCE if k == reference_k else f"k{k}"
 
@@ -126,7 +136,8 @@ def studies(k_values: Sequence[int], reference_k: int, depth: int, names: Sequen
         value = paper_k_pdms(k / depth)
         return None if value is None or ref_paper is None else value - ref_paper
 
-    k_cmp = tuple(Comparison(k_run(k, reference_k), REFERENCE, "<", paper_delta(k))
+    k_cmp = tuple(Comparison(k_run(k, reference_k), REFERENCE, paper_k_direction(k, reference_k, depth),
+                             paper_delta(k))
                   for k in sorted(set(k_values)) if k != reference_k)
     baseline_rows = (Row("final_cache", "final-cache condition only (outside)", None),
                      Row(REFERENCE, "DiffAdapterVLA, inside the late layers (full)", None))
@@ -167,7 +178,8 @@ def studies(k_values: Sequence[int], reference_k: int, depth: int, names: Sequen
             note=f"The paper's best K is 12 of 36 layers, a third of the depth; here K = {reference_k} of {depth}. "
                  "Its table: " + ", ".join(f"K = {k} {v}" for k, v in PAPER_K.items()) + ". The paper column "
                  "interpolates it linearly at the same share of the depth (K = 36 k / L); a share beyond 20 of 36 "
-                 "has no paper value."),
+                 "has no paper value. The expected direction of each K against the reference follows the paper's "
+                 "values at the two shares; beyond its table the paper's decline after K = 12 is taken to go on."),
         "denoising": Study(
             "denoising", "Deterministic denoising steps on the same checkpoint", "denoising-step table",
             (Row("steps1", "1 step", 1.92), Row(REFERENCE, "5 steps (full)", 87.00),

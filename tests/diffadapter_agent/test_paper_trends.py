@@ -75,6 +75,17 @@ def test_paper_k_table_is_read_at_the_same_share_of_depth():
     k = pt.studies((1, 2, 3, 4, 5), 2, 6)["k_sweep"]
     assert [c.run for c in k.comparisons] == ["k1", "k3", "k4", "k5"]
     assert k.comparisons[0].paper_delta == pytest.approx((73.0 + 84.1) / 2 - 86.9)
+    assert {c.run: c.expected for c in k.comparisons} == {"k1": "<", "k3": "<", "k4": "<", "k5": "<"}
+
+
+def test_k_sweep_directions_follow_the_paper_when_the_reference_is_not_its_best_share():
+    """The demo's K = 3 of 6 is 18 of 36 in the paper's terms, past its peak: K = 2 (12 of 36) is expected above."""
+    k = pt.studies((1, 2, 3, 4, 5), 3, 6)["k_sweep"]
+    expected = {c.run: c.expected for c in k.comparisons}
+    assert expected == {"k1": "<", "k2": ">", "k4": "<", "k5": "<"}
+    deltas = {c.run: c.paper_delta for c in k.comparisons}
+    assert deltas["k2"] == pytest.approx(86.9 - (82.1 + 81.1) / 2) and deltas["k4"] is None
+    assert pt.paper_k_direction(5, 4, 6) == "<" and pt.paper_k_direction(4, 5, 6) == ">"  # both beyond the table
 
 
 def test_the_full_budget_is_the_default_and_anything_less_is_labelled_reduced():
