@@ -1,7 +1,6 @@
 """Parameter accounting on the real 8B config (meta device, no weights) and on the tiny backbone."""
 
 import pytest
-import torch
 
 from diffadapter_agent.model.backbone.tiny import build_tiny_backbone
 from diffadapter_agent.model.backbone.wrapper import QwenVLBackbone

@@ -7,8 +7,6 @@ conftest.py (`mini_root`: 2 logs, 10 scenes of split `minitest`), with its scori
 """
 from __future__ import annotations
 
-import gzip
-import json
 import os
 import shutil
 import signal
