@@ -38,6 +38,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from pdms.atomic_files import atomic_path, atomic_write_text
+
 from navsim_bridge.compare import pooled, read_scores, split_logs
 
 from .demo import DemoConfig, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
@@ -363,9 +365,7 @@ def backbone_checksum(backbone: str) -> str:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def _evaluate(cfg: TrendsConfig, checkpoint: Path, data_root: Path, exp_root: Path, out: Path,
@@ -606,9 +606,7 @@ def write_report(cfg: TrendsConfig, summary: dict) -> Path:
     for name, study in summary["studies"].items():
         plot_study(study, report.parent / f"{stem.name}-{name}.png")
     text = render_report(cfg, summary, stem.name)
-    tmp = report.with_name(report.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, report)
+    atomic_write_text(report, text)
     _write_json(report.with_suffix(".json"), summary)
     print(f"report: {report} (summary {report.with_suffix('.json')})", flush=True)
     return report
@@ -732,10 +730,11 @@ def plot_study(study: dict, path: Path) -> Path:
     ax.set_title(study["title"], fontsize=9)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 

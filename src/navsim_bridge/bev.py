@@ -24,6 +24,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from pdms.atomic_files import atomic_path
 from pdms.config import PACIFICA
 from pdms.results import PDMS, REPORT_KEYS, ResultTable
 from pdms.se2 import global_to_local as to_ego
@@ -163,9 +164,9 @@ def render_bev(path: str | os.PathLike, scenario: Mapping[str, Any], candidate: 
     ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
     return out

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,6 +55,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from pdms.atomic_files import atomic_write_text
 from pdms.csv_io import write_results_csv, write_trajectories
 from pdms.epdms import score_epdms
 from pdms.epdms_frames import add_extended_comfort_rows, read_ec_frames, write_ec_frames
@@ -294,9 +294,7 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
         write_results_csv(csv_path, rows, table)
     summary = summarize(rows, cfg.metric)
     summary_path = out / "summary.json"
-    tmp = summary_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"agent": spec.path, "split": split.name, **summary}, indent=2) + "\n")
-    os.replace(tmp, summary_path)
+    atomic_write_text(summary_path, json.dumps({"agent": spec.path, "split": split.name, **summary}, indent=2) + "\n")
     plots = []
     if cfg.plots or cfg.plot_tokens:
         plots = render_plots(out / "bev", rows, trajectories, ScoringCache(cache_dir, log_capacity=1), per_log,

@@ -34,8 +34,8 @@ import numpy as np
 
 from pdms import epdms_cli
 from pdms.config import EPDMSConfig, PDMSConfig
-from pdms.csv_io import (AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, atomic_write_text, read_results_csv,
-                         read_trajectories)
+from pdms.atomic_files import atomic_write_text
+from pdms.csv_io import AVERAGE_TOKEN, TrajectoryCSVError, TrajectorySet, read_results_csv, read_trajectories
 from pdms.parallel import ScoreItem, ScoringAborted, iter_scores, resolve_workers
 from pdms.results import EPDMS, PDMS, invalid_row, mean_metrics
 from pdms.scenario import ScenarioError

@@ -27,7 +27,7 @@ import numpy as np
 
 from .api import simulate
 from .config import EPDMSConfig
-from .csv_io import atomic_write_text
+from .atomic_files import atomic_write_text
 from .epdms import _weighted_average, predecessors
 from .interpolation import candidate_poses_to_global
 from .metrics.comfort import extended_comfort_rms

@@ -25,7 +25,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .csv_io import TrajectoryCSVError, atomic_write_text, read_results_csv, read_trajectories, write_results_csv
+from .atomic_files import atomic_path, atomic_write_bytes, atomic_write_text
+from .csv_io import TrajectoryCSVError, read_results_csv, read_trajectories, write_results_csv
 from .results import PDMS, ResultTable
 
 FAILURE_COLUMNS = ("token", "log_name", "stage", "error")  # pdms-eval's failures.csv
@@ -203,9 +204,8 @@ def read_failures(path: Path) -> list[dict]:
 def write_failures(path: Path, failures: Sequence[dict]) -> None:
     import pandas as pd
 
-    tmp = path.with_suffix(".tmp")
-    pd.DataFrame(list(failures), columns=list(FAILURE_COLUMNS)).to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pd.DataFrame(list(failures), columns=list(FAILURE_COLUMNS)).to_csv(tmp, index=False)
 
 
 def strip_torn_line(path: Path) -> str | None:
@@ -214,9 +214,7 @@ def strip_torn_line(path: Path) -> str | None:
     if not data or data.endswith(b"\n"):
         return None
     cut = data.rfind(b"\n") + 1
-    tmp = path.with_suffix(".torn.tmp")
-    tmp.write_bytes(data[:cut])
-    os.replace(tmp, path)
+    atomic_write_bytes(path, data[:cut])
     return data[cut:].decode("utf-8", "replace")
 
 

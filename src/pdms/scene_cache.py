@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 import shapely
 
-from .csv_io import atomic_write_bytes
+from .atomic_files import atomic_write_bytes
 from .scenario import (EgoState, MapObject, Observation, Scenario, Scene, _gc_paused, _scenario_files,
                        file_scenarios)
 

@@ -217,4 +217,4 @@ def test_writer_rejects_what_nuplan_would_misread(tmp_path):
     with pytest.raises(MapError, match="zero-length"):
         write_gpkg(tmp_path / "d.gpkg", {"boundaries": [{"fid": 1, "geometry": LineString([(0, 0), (0, 0)]),
                                                          "boundary_type_fid": 2}]}, 32617)
-    assert not (tmp_path / "a.gpkg").exists() and not list(tmp_path.glob("*.tmp"))
+    assert not list(tmp_path.iterdir())  # no map and no temporary file left by a failed write

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
@@ -23,6 +22,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
+
+from pdms.atomic_files import atomic_path, atomic_write_text
 
 from navsim_bridge.scenes import SceneLoader
 
@@ -64,7 +65,7 @@ class FeatureCache:
                     f"{info.get('fingerprint')!r}, now {fingerprint!r}); delete it or choose another --feature-cache")
         else:
             self.root.mkdir(parents=True, exist_ok=True)
-            _atomic_text(info_path, json.dumps({"format": CACHE_FORMAT, "fingerprint": fingerprint,
+            atomic_write_text(info_path, json.dumps({"format": CACHE_FORMAT, "fingerprint": fingerprint,
                                                 "builder": dict(builder_info or {})}, indent=2) + "\n")
 
     def path(self, entry: CacheEntry) -> Path:
@@ -74,16 +75,8 @@ class FeatureCache:
         return self.path(entry).is_file()
 
     def write(self, entry: CacheEntry, tensors: Mapping[str, torch.Tensor]) -> None:
-        path = self.path(entry)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(self.path(entry)) as tmp:
+            save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp))
 
     def read(self, entry: CacheEntry) -> Dict[str, torch.Tensor]:
         path = self.path(entry)
@@ -100,12 +93,6 @@ class FeatureCache:
             return True
         except FeatureCacheError:
             return False
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def build_feature_cache(cache: FeatureCache, split: Any, paths: Any, feature_fn: FeatureFn,

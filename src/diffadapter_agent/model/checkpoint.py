@@ -32,6 +32,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from pdms.atomic_files import atomic_write_text
+
 FORMAT = "diffadapter-checkpoint"
 FORMAT_VERSION = 1
 MODEL_FILE = "model.safetensors"
@@ -125,10 +127,7 @@ def save_checkpoint(
 
 def write_latest(checkpoints_dir: str | os.PathLike, name: str) -> None:
     """Point `<checkpoints_dir>/LATEST` at the checkpoint directory `name` (atomic)."""
-    target = Path(checkpoints_dir) / LATEST_FILE
-    tmp = target.with_name(f".{LATEST_FILE}.tmp-{os.getpid()}")
-    tmp.write_text(name + "\n")
-    os.replace(tmp, target)
+    atomic_write_text(Path(checkpoints_dir) / LATEST_FILE, name + "\n")
 
 
 def _write_json(path: Path, obj: Any) -> None:

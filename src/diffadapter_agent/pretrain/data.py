@@ -10,12 +10,13 @@ root with maps works.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Dict, Iterable, List, Sequence, Tuple
 
 import numpy as np
 import torch
+
+from pdms.atomic_files import atomic_path
 
 from navsim_bridge.cache.mapview import load_road_map
 from navsim_bridge.facts import scene_facts
@@ -55,12 +56,9 @@ def scene_records(data_root: str, split: str, questions: str = "binned") -> List
 
 def write_records(path: Path, records: Iterable[dict]) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w") as fh:
         for rec in records:
             fh.write(json.dumps(rec) + "\n")
-    os.replace(tmp, path)
     return path
 
 

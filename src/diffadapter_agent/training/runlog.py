@@ -21,6 +21,8 @@ import os
 from pathlib import Path
 from typing import Any, Dict, List, Mapping
 
+from pdms.atomic_files import atomic_write_text
+
 
 class RunLog:
     """Append-only JSON-lines log at ``path``; writes only when ``enabled`` (the rank that owns the run's files)."""
@@ -60,7 +62,4 @@ class RunLog:
         if not self.enabled or not self.path.exists():
             return
         kept = [r for r in self.records() if (r.get("step") or 0) <= step]
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with tmp.open("w", encoding="utf-8") as fh:
-            fh.write("".join(json.dumps(r) + "\n" for r in kept))
-        os.replace(tmp, self.path)
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))

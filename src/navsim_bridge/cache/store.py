@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
-import tempfile
 import zlib
 from pathlib import Path
 from typing import Any, Iterable, Iterator
+
+from pdms.atomic_files import atomic_write_bytes
 
 SUFFIX = ".jsonl.gz"
 FAILURES_FILE = "failures.tsv"
@@ -44,29 +44,6 @@ def log_file(cache_dir: Path, log_name: str) -> Path:
     return Path(cache_dir) / f"{log_name}{SUFFIX}"
 
 
-def _file_mode() -> int:
-    """0o666 minus the process umask (mkstemp would leave 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, _file_mode())
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def encode(scenario: dict[str, Any]) -> str:
     """One JSON line (no newline) of an interchange scenario."""
     return json.dumps(scenario, separators=(",", ":"), allow_nan=False)
@@ -78,7 +55,7 @@ def write_log(cache_dir: Path, log_name: str, scenarios: Iterable[dict[str, Any]
     # mtime=0: identical content gives identical bytes; level 1: ~3x faster than 6, ~15 % larger
     data = gzip.compress(lines.encode("utf-8"), compresslevel=COMPRESS_LEVEL, mtime=0)
     path = log_file(cache_dir, log_name)
-    _atomic_write_bytes(path, data)
+    atomic_write_bytes(path, data)
     return path
 
 
@@ -176,7 +153,7 @@ def write_failures(cache_dir: Path, failures: list[tuple[str, str, str]]) -> Pat
     for token, log_name, error in failures:
         rows.append("\t".join([token, log_name, " ".join(error.split())]))
     path = Path(cache_dir) / FAILURES_FILE
-    _atomic_write_bytes(path, ("\n".join(rows) + "\n").encode("utf-8"))
+    atomic_write_bytes(path, ("\n".join(rows) + "\n").encode("utf-8"))
     return path
 
 
@@ -184,7 +161,7 @@ def write_info(cache_dir: Path, info: dict[str, Any]) -> Path:
     import yaml
 
     path = Path(cache_dir) / INFO_FILE
-    _atomic_write_bytes(path, yaml.safe_dump(info, sort_keys=False).encode("utf-8"))
+    atomic_write_bytes(path, yaml.safe_dump(info, sort_keys=False).encode("utf-8"))
     return path
 
 
@@ -248,4 +225,4 @@ def claim_format(cache_dir: Path, metric: str, format_version: int) -> None:
     if not marker.is_file():
         text = yaml.safe_dump({"format": "navsim-pdm-scenario", "format_version": format_version, "metric": metric},
                               sort_keys=False)
-        _atomic_write_bytes(marker, text.encode("utf-8"))
+        atomic_write_bytes(marker, text.encode("utf-8"))

@@ -8,12 +8,13 @@ unique integer fids, integer relation columns without NULLs, the geometry type o
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from pdms.atomic_files import atomic_path
 
 from .errors import MapError
 from .gpkg import encode_geometry
@@ -145,24 +146,18 @@ def write_gpkg(path: str | Path, layers: Mapping[str, Sequence[Mapping[str, Any]
     unknown = set(layers) - set(GPKG_LAYERS)
     if unknown:
         raise MapError(f"unknown GPKG layers {sorted(unknown)}; known: {sorted(GPKG_LAYERS)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.unlink(missing_ok=True)
-    con = sqlite3.connect(tmp)
-    try:
-        _create_core_tables(con, epsg)
-        meta = [{"fid": 1, "key": "projectedCoordSystem", "value": f"EPSG:{epsg}"}]
-        _write_layer(con, "meta", GPKG_LAYERS["meta"], meta, epsg)
-        for name, schema in GPKG_LAYERS.items():
-            if name != "meta":
-                _write_layer(con, name, schema, layers.get(name, []), epsg)
-        con.commit()
-    except BaseException:
-        con.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    con.close()
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        con = sqlite3.connect(tmp)
+        try:
+            _create_core_tables(con, epsg)
+            meta = [{"fid": 1, "key": "projectedCoordSystem", "value": f"EPSG:{epsg}"}]
+            _write_layer(con, "meta", GPKG_LAYERS["meta"], meta, epsg)
+            for name, schema in GPKG_LAYERS.items():
+                if name != "meta":
+                    _write_layer(con, name, schema, layers.get(name, []), epsg)
+            con.commit()
+        finally:
+            con.close()
     return path
 
 
