@@ -191,3 +191,15 @@ def test_micro_baseline_study_trains_the_mlp_and_judges_the_goal(tmp_path):
     report = (tmp_path / "docs" / "trends.md").read_text()
     assert "Against the ego-status MLP" in report and "**not above**" in report
     assert "The paper's trends, in all" not in report  # the goal is not counted as a paper trend
+
+
+def test_the_diffgrpo_run_is_a_diffadapter_rft_command(tmp_path):
+    # docs/mini-vlm.md gives the diffgrpo run as a diffadapter-rft command line: it must build the same config
+    from diffadapter_agent.training.rft_cli import build_parser, config_from_args
+
+    paths = {"sft": tmp_path / "sft", "data": tmp_path / "data", "exp": tmp_path / "exp", "out": tmp_path / "rft"}
+    for cfg, seed in ((pt.TrendsConfig(), 4), (pt.TrendsConfig(rft_steps=3, rft_lr=3e-4, rft_group_size=4), 0)):
+        expected = pt.rft_run_config(cfg, seed, paths["sft"], paths["data"], paths["exp"], paths["out"])
+        argv = ["--sft-checkpoint", str(paths["sft"]), "--data-root", str(paths["data"]), "--exp-root",
+                str(paths["exp"]), "--out", str(paths["out"]), *pt.rft_cli_flags(cfg, seed)]
+        assert replace(config_from_args(build_parser().parse_args(argv)), progress=expected.progress) == expected
