@@ -379,35 +379,25 @@ def _evaluate(cfg: TrendsConfig, checkpoint: Path, data_root: Path, exp_root: Pa
     return {k: float(v) for k, v in result.summary.items() if isinstance(v, (int, float))}
 
 
-def rft_run_config(cfg: TrendsConfig, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path):
-    """The `RunConfig` of the `diffgrpo` run: DiffGRPO from `sft` with scripts/rft_experiment.py's settings (DDIM
-    chains, eta 1, floor 0.04, reward weights 5:5:2, BC 0.1, eps-MSE anchor 0.05), with the camera, the world's
-    seed as the RFT seed. `diffadapter-rft` builds the same config from `rft_cli_flags`."""
-    from .model.diffusion.samplers import StochasticSamplerConfig
-    from .training.rft.config import RFTConfig
-    from .training.rft.grpo import GRPOConfig
-    from .training.rft.losses import AnchorConfig
-    from .training.rft.rewards import RewardConfig
-    from .training.rft.run import RunConfig
-
-    return RunConfig(
-        sft_checkpoint=str(sft), split="navtrain", out=str(out), data_root=str(data_root), exp_root=str(exp_root),
-        progress=cfg.demo.progress,
-        rft=RFTConfig(epochs=cfg.rft_epochs, max_steps=cfg.rft_steps, scenes_per_step=cfg.rft_scenes_per_step,
-                      lr=cfg.rft_lr, min_lr=cfg.rft_min_lr, seed=seed, condition_cache_scenes=100_000,
-                      sampler=StochasticSamplerConfig(method="ddim", eta=1.0, min_std=0.04),
-                      grpo=GRPOConfig(group_size=cfg.rft_group_size),
-                      anchors=AnchorConfig(bc_weight=0.1, ref_weight=0.05)),
-        reward=RewardConfig(progress_weight=5.0, ttc_weight=5.0, comfort_weight=2.0))
-
-
 def rft_cli_flags(cfg: TrendsConfig, seed: int) -> List[str]:
-    """The `diffadapter-rft` flags (besides the paths) that give the `diffgrpo` run's config (tested)."""
+    """The `diffadapter-rft` flags (besides the paths) of the `diffgrpo` run: DiffGRPO with
+    scripts/rft_experiment.py's settings (DDIM chains, eta 1, floor 0.04, reward weights 5:5:2, BC 0.1, eps-MSE
+    anchor 0.05), with the camera, the world's seed as the RFT seed, frozen-VLM caches kept across steps."""
     flags = ["--split", "navtrain", "--epochs", str(cfg.rft_epochs), "--scenes-per-step", str(cfg.rft_scenes_per_step),
-             "--group-size", str(cfg.rft_group_size), "--lr", f"{cfg.rft_lr:g}", "--min-lr", f"{cfg.rft_min_lr:g}",
+             "--group-size", str(cfg.rft_group_size), "--lr", f"{cfg.rft_lr!r}", "--min-lr", f"{cfg.rft_min_lr!r}",
              "--seed", str(seed), "--condition-cache-scenes", "100000", "--chain-method", "ddim", "--eta", "1",
              "--min-std", "0.04", "--bc-weight", "0.1", "--ref-weight", "0.05", "--reward-weights", "5,5,2"]
     return flags + (["--max-steps", str(cfg.rft_steps)] if cfg.rft_steps is not None else [])
+
+
+def rft_run_config(cfg: TrendsConfig, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path):
+    """The `RunConfig` of the `diffgrpo` run from `sft`: what `diffadapter-rft` builds from `rft_cli_flags`, so the
+    documented command line and the study's run are one config."""
+    from .training.rft_cli import build_parser, config_from_args
+
+    argv = ["--sft-checkpoint", str(sft), "--data-root", str(data_root), "--exp-root", str(exp_root),
+            "--out", str(out), *rft_cli_flags(cfg, seed)]
+    return replace(config_from_args(build_parser().parse_args(argv)), progress=cfg.demo.progress)
 
 
 def _rft(cfg: TrendsConfig, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path) -> Path:

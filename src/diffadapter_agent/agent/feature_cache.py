@@ -66,7 +66,7 @@ class FeatureCache:
         else:
             self.root.mkdir(parents=True, exist_ok=True)
             atomic_write_text(info_path, json.dumps({"format": CACHE_FORMAT, "fingerprint": fingerprint,
-                                                "builder": dict(builder_info or {})}, indent=2) + "\n")
+                                                     "builder": dict(builder_info or {})}, indent=2) + "\n")
 
     def path(self, entry: CacheEntry) -> Path:
         return self.root / entry.log_name / f"{entry.token}.safetensors"
