@@ -497,7 +497,8 @@ def run_trends(cfg: TrendsConfig) -> dict:
             t0 = time.monotonic()
             print(f"[{index}/{total}] seed {seed} {run.name} ({run.kind}) ...", flush=True)
             results[seed][run.name] = make_run(cfg, run, seed, seed_dir)
-            print(f"[{index}/{total}] seed {seed} {run.name}: PDMS {100 * results[seed][run.name]['summary']['PDMS']:.1f} "
+            pdms = 100 * results[seed][run.name]["summary"]["PDMS"]
+            print(f"[{index}/{total}] seed {seed} {run.name}: PDMS {pdms:.1f} "
                   f"({time.monotonic() - t0:.0f} s; {(time.monotonic() - started) / 60:.1f} min in all)", flush=True)
     summary = summarize(cfg, results, depth)
     write_report(cfg, summary)
@@ -536,7 +537,8 @@ def summarize(cfg: TrendsConfig, results: Mapping[int, Mapping[str, dict]], dept
     scores = {seed: {name: read_scores(out / f"seed-{seed}" / "runs" / name / r["scores"])
                      for name, r in runs.items()} for seed, runs in results.items()}
     all_studies = studies(cfg.k_values, cfg.reference_k, depth, cfg.studies)
-    report: Dict[str, Any] = {"config": _config_dict(cfg), "depth": depth, "studies": {}}
+    report: Dict[str, Any] = {"config": _config_dict(cfg), "depth": depth,
+                              "backbone_sha256": backbone_checksum(cfg.demo.backbone), "studies": {}}
     for name in cfg.studies:
         study = all_studies[name]
         rows = [{"run": row.run, "label": row.label, "paper": row.paper,
@@ -623,6 +625,11 @@ def _label(study: dict, run: str) -> str:
     return next(r["label"] for r in study["rows"] if r["run"] == run)
 
 
+def _checksum_note(summary: dict) -> str:
+    checksum = summary.get("backbone_sha256", "tiny")
+    return "" if checksum == "tiny" else f"; its files' sha256 {checksum[:12]}..."
+
+
 def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
     d = cfg.demo
     n = len(cfg.seeds)
@@ -637,11 +644,13 @@ def render_report(cfg: TrendsConfig, summary: dict, stem: str) -> str:
                   "figures as a run of the protocol at this budget, not as the study's result; the full study is "
                   "`diffadapter-paper-trends` with its defaults (docs/mini-vlm.md).", ""]
     lines += ["```bash", cfg.command or "diffadapter-paper-trends", "```", "",
-              f"Backbone `{d.backbone}` ({summary['depth']} text layers), frozen. Seeds {', '.join(map(str, cfg.seeds))}: "
+              f"Backbone `{d.backbone}` ({summary['depth']} text layers{_checksum_note(summary)}), frozen. "
+              f"Seeds {', '.join(map(str, cfg.seeds))}: "
               f"seed S writes its own synthetic world (seed S, {d.scenes} scenes) and trains every run with seed S. "
               f"SFT: the demo's recipe (docs/demo.md), {d.train_steps} steps of {d.batch_size} scenes, lr {d.lr:g} -> "
               f"{d.min_lr:g}, K = {d.num_late_layers}, bottleneck {d.adapter_dim}, ego status as numbers into g_t. "
-              + ((f"DiffGRPO: {cfg.rft_epochs} epoch(s)" + (f" (at most {cfg.rft_steps} steps)" if cfg.rft_steps else "")
+              + ((f"DiffGRPO: {cfg.rft_epochs} epoch(s)"
+                  + (f" (at most {cfg.rft_steps} steps)" if cfg.rft_steps else "")
                   + f" of {cfg.rft_scenes_per_step} scenes x G = {cfg.rft_group_size}, lr {cfg.rft_lr:g} -> "
                   f"{cfg.rft_min_lr:g}, DDIM chains eta 1 (scripts/rft_experiment.py's settings), with the camera. ")
                  if "diffgrpo" in cfg.studies else "")
@@ -763,7 +772,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: 1 2 3 4 5)")
     p.add_argument("--backbone", default=d.backbone, help="frozen VLM: 'mini' (the shipped pretrained mini-VLM), "
                    "'tiny' (random toy VLM, tests) or a model directory (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=d.train_steps, help="SFT optimizer steps per run (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=d.train_steps,
+                   help="SFT optimizer steps per run (default: %(default)s)")
     p.add_argument("--scenes", type=int, default=d.scenes, help="scenes of each seed's world (default: %(default)s)")
     p.add_argument("--image-size", default=f"{d.image_width}x{d.image_height}", metavar="WxH",
                    help="CAM_F0 size of the worlds (default: %(default)s)")

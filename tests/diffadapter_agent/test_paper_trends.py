@@ -215,3 +215,27 @@ def test_the_diffgrpo_run_is_a_diffadapter_rft_command(tmp_path):
                           anchors=AnchorConfig(bc_weight=0.1, ref_weight=0.05)),
             reward=RewardConfig(progress_weight=5.0, ttc_weight=5.0, comfort_weight=2.0))
         assert pt.rft_run_config(cfg, seed, sft, data, exp, out) == expected
+
+
+DOCS = Path(__file__).resolve().parents[2] / "docs"
+
+
+def _config_of(saved: dict) -> pt.TrendsConfig:
+    """The TrendsConfig a saved summary was made with (JSON lists back to tuples)."""
+    fields = dict(saved)
+    for name in ("seeds", "studies", "k_values"):
+        fields[name] = tuple(fields[name])
+    return pt.TrendsConfig(**{**fields, "demo": DemoConfig(**fields["demo"])})
+
+
+def test_the_committed_report_is_the_full_study_on_the_shipped_mini_vlm():
+    # docs/paper-trends.md must be what the code renders from docs/paper-trends.json, made at the full budget over
+    # the mini-VLM shipped now: a retrained mini-VLM (another checksum) or a hand edit fails here until the
+    # study is rerun (docs/mini-vlm.md, "The paper's trends")
+    saved = json.loads((DOCS / "paper-trends.json").read_text())
+    cfg = _config_of(saved["config"])
+    assert cfg.demo.backbone == "mini" and pt.is_full_budget(cfg)
+    assert saved["backbone_sha256"] == pt.backbone_checksum("mini")
+    assert pt.render_report(cfg, saved, "paper-trends") == (DOCS / "paper-trends.md").read_text()
+    for name in cfg.studies:
+        assert (DOCS / f"paper-trends-{name}.png").stat().st_size > 1000
