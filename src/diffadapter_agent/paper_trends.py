@@ -626,7 +626,7 @@ def _label(study: dict, run: str) -> str:
 
 
 def _checksum_note(summary: dict) -> str:
-    checksum = summary.get("backbone_sha256", "tiny")
+    checksum = summary["backbone_sha256"]  # "tiny" for the toy VLM built from its config
     return "" if checksum == "tiny" else f"; its files' sha256 {checksum[:12]}..."
 
 
