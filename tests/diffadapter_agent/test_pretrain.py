@@ -297,3 +297,55 @@ def test_scene_slots_are_in_the_prompt_and_labelled_with_their_bins(tmp_path):
     printed = format_accuracy(table)
     assert "numbers read back" not in printed
     assert all(any(line.startswith(name + " [") for line in printed.splitlines()) for name, *_ in qa.SLOTS)
+
+
+def test_continued_pretraining_starts_from_the_given_weights_and_refuses_a_mismatch(tmp_path):
+    from PIL import Image
+    from transformers import Qwen3VLForConditionalGeneration
+
+    from diffadapter_agent.model.backbone.prompt import EgoStatusSample, PlanningSample, prompt_text
+    from diffadapter_agent.model.checkpoint import directory_checksum
+    from diffadapter_agent.pretrain.trainer import batch_indices
+
+    model_cfg = replace(SMALL, questions="slots")
+    image = tmp_path / "cam.png"
+    Image.fromarray(np.full((90, 160, 3), 90, np.uint8)).save(image)
+    status = EgoStatusSample(np.zeros(3), np.array([6.0, 0.0]), np.zeros(2))
+    prompt = prompt_text(PlanningSample(np.zeros((90, 160, 3), np.uint8), np.array([0, 1, 0, 0]), (status,) * 4),
+                         slots=True)
+    facts = [_facts(route_ahead=tuple((d, k * 0.05 * d, 0.01 * k * d) for d in (5.0, 10.0, 20.0, 30.0, 40.0)),
+                    lead_gap=None if k % 2 else 12.0 + k) for k in range(4)]
+    records = [{"token": f"t{k}", "log_name": "l", "image": str(image), "prompt": prompt,
+                "qa": [list(p) for p in qa.frame_qa(f, questions="slots")], "slots": qa.slot_bins(f)}
+               for k, f in enumerate(facts)]
+    cfg = PretrainConfig(steps=2, batch_size=2, save_every=1, warmup_steps=1)
+    first = pretrain(records, tmp_path / "first", cfg, model_cfg, progress=False)
+
+    def losses(run):
+        return [json.loads(line)["loss"] for line in (run / "losses.jsonl").read_text().splitlines()]
+
+    stage2 = replace(cfg, seed=5)
+    pretrain(records, tmp_path / "second", stage2, model_cfg, progress=False, init_from=first)
+    pretrain(records, tmp_path / "fresh", stage2, model_cfg, progress=False)
+    # step 0 of the continued run is the first model's loss on that step's batch, not a fresh init's
+    start = Qwen3VLForConditionalGeneration.from_pretrained(str(first), dtype="float32").train()
+    batch = [records[i] for i in batch_indices(5, 0, len(records), 2)]
+    enc = encode_batch(batch, build_processor(model_cfg))
+    enc.pop("answer_index")
+    with torch.no_grad():
+        expected = float(start(**enc).loss)
+    assert losses(tmp_path / "second")[0] == pytest.approx(expected, abs=2e-6)
+    assert abs(losses(tmp_path / "fresh")[0] - expected) > 0.01
+    settings = json.loads((tmp_path / "second" / "pretrain_config.json").read_text())
+    assert settings["init_from"] == {"path": str(first), "sha256": directory_checksum(first)}
+    assert "init_from" not in json.loads((tmp_path / "fresh" / "pretrain_config.json").read_text())
+    # a resumed run keeps its starting point; weights of another architecture or tokenizer are refused
+    with pytest.raises(ValueError, match="holds a run started from .*first.*not from a fresh init"):
+        pretrain(records, tmp_path / "second", replace(stage2, steps=3), model_cfg, progress=False)
+    with pytest.raises(ValueError, match="do not fit this model config"):
+        pretrain(records, tmp_path / "wide", cfg, replace(model_cfg, intermediate_size=96), progress=False,
+                 init_from=first)
+    with pytest.raises(ValueError, match="tokenizer is not the one"):
+        pretrain(records, tmp_path / "binned", cfg, SMALL, progress=False, init_from=first)
+    with pytest.raises(ValueError, match="not a model directory"):
+        pretrain(records, tmp_path / "none", cfg, model_cfg, progress=False, init_from=tmp_path / "nowhere")

@@ -36,6 +36,7 @@ from navsim_bridge.synth.scenario import SIGNAL_RULES
 
 from ..model.backbone.processor import load_processor
 from ..model.checkpoint import directory_checksum
+from . import shipped_model_dir
 from .data import read_records, scene_records, write_records
 from .model import MiniVLMConfig
 from .qa import QUESTION_SETS
@@ -125,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "centre ahead and the lead's gap and closing speed as numbers) or slots (the binned questions "
                    "after the planner's own prompt, whose 12 scene-slot tokens are taught those numbers as bins) "
                    "(default: %(default)s)")
+    p.add_argument("--init-from", default=None, help="start from the weights of this mini-VLM directory (`mini`: the "
+                   "shipped one) instead of a fresh init: continued pretraining, e.g. on a world of another "
+                   "--world-seed; the optimizer and the lr schedule start afresh (default: a fresh init)")
     p.add_argument("--workers", type=int, default=1, help="processes writing the world (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")
@@ -159,8 +163,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not args.eval_only:
             world = None if args.world else {"seed": args.world_seed, "scenes": args.world_scenes,
                                              "frames_per_log": WORLD_FRAMES_PER_LOG, "signals": args.world_signals}
+            init_from = None
+            if args.init_from is not None:
+                init_from = shipped_model_dir() if args.init_from == "mini" else Path(args.init_from)
             model_dir = pretrain(records, out / "train", cfg, model_cfg, progress=False if args.no_progress else None,
-                                 meta={"world": world})
+                                 meta={"world": world}, init_from=init_from)
             checksum = directory_checksum(model_dir)
             (out / "train" / "model.sha256").write_text(checksum + "\n")
             print(f"== saved {model_dir} (sha256 of its files: {checksum})", flush=True)

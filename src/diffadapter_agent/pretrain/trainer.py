@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from diffadapter_agent.model.backbone.slots import BIN_TOKENS, SLOTS, bin_value
+from diffadapter_agent.model.checkpoint import directory_checksum
 
 from .data import encode_batch, majority_answers, slot_positions
 from .model import MiniVLMConfig, build_mini_vlm
@@ -97,11 +98,34 @@ def _read_log(path: Path, upto: int) -> List[dict]:
     return [r for r in rows if r["step"] < upto]
 
 
+def start_from(model, processor, init_from: Path) -> None:
+    """Load the weights of the mini-VLM directory `init_from` into `model` (continued pretraining), strictly:
+    its tokenizer must be `processor`'s and its tensors must be `model`'s, name for name and shape for shape."""
+    from transformers import Qwen3VLForConditionalGeneration
+
+    from ..model.backbone.processor import load_processor
+
+    init_from = Path(init_from)
+    if not (init_from / "config.json").is_file():
+        raise ValueError(f"--init-from {init_from}: not a model directory (no config.json)")
+    if load_processor(init_from, local_files_only=True).tokenizer.get_vocab() != processor.tokenizer.get_vocab():
+        raise ValueError(f"--init-from {init_from}: its tokenizer is not the one of this model config "
+                         "(another --questions set?)")
+    source = Qwen3VLForConditionalGeneration.from_pretrained(str(init_from), dtype="float32")
+    try:
+        model.load_state_dict(source.state_dict(), strict=True)
+    except RuntimeError as err:
+        first = str(err).strip().splitlines()[-1].strip()
+        raise ValueError(f"--init-from {init_from}: its weights do not fit this model config ({first})") from None
+
+
 def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainConfig(),
              model_cfg: MiniVLMConfig = MiniVLMConfig(), progress: Optional[bool] = None,
-             meta: Optional[dict] = None) -> Path:
+             meta: Optional[dict] = None, init_from: Optional[Path] = None) -> Path:
     """Train on `records` for `cfg.steps` steps below `out` (resuming); returns the saved model directory.
-    `meta` (e.g. the world's seed and size) is recorded in ``pretrain_config.json`` beside the run's settings."""
+    `meta` (e.g. the world's seed and size) is recorded in ``pretrain_config.json`` beside the run's settings.
+    `init_from`: a mini-VLM directory whose weights the run starts from instead of a fresh init under
+    `cfg.seed` (continued pretraining; its checksum is recorded); the optimizer and the schedule start afresh."""
     from tqdm.auto import tqdm
 
     if not records:
@@ -111,18 +135,29 @@ def pretrain(records: Sequence[dict], out: Path, cfg: PretrainConfig = PretrainC
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     model, processor = build_mini_vlm(model_cfg, cfg.seed)
+    start_meta = {}
+    if init_from is not None:
+        start_from(model, processor, init_from)
+        start_meta = {"init_from": {"path": str(init_from), "sha256": directory_checksum(Path(init_from))}}
     model.train()
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2]
     other = [p for n, p in model.named_parameters() if p.dim() < 2]
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                    {"params": other, "weight_decay": 0.0}], lr=cfg.lr)
     ckpt = out / "checkpoint"
+    settings = out / "pretrain_config.json"
+    if settings.is_file() and (ckpt / "state.json").is_file():  # a resumed run keeps its starting point
+        before = json.loads(settings.read_text()).get("init_from")
+        if before != start_meta.get("init_from"):
+            raise ValueError(f"{out} holds a run started from "
+                             f"{before['path'] if before else 'a fresh init'}, not from "
+                             f"{init_from if init_from is not None else 'a fresh init'}; use another --out")
     start = _load_checkpoint(ckpt, model, optimizer)
     log_path = out / "losses.jsonl"
     rows = _read_log(log_path, start)
     log_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    (out / "pretrain_config.json").write_text(json.dumps({"pretrain": asdict(cfg), "model": model_cfg.to_dict(),
-                                                          "records": len(records)} | dict(meta or {}),
+    settings.write_text(json.dumps({"pretrain": asdict(cfg), "model": model_cfg.to_dict(),
+                                                          "records": len(records)} | start_meta | dict(meta or {}),
                                                          indent=1) + "\n")
     bar = tqdm(total=cfg.steps, initial=start, desc="pretrain", disable=progress is False)
     with open(log_path, "a") as log:
