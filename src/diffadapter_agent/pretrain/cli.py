@@ -16,8 +16,8 @@ Stages, each kept under ``--out`` and resumed when the command runs again:
    within one bin and as the error of its centre.
 
 ``--eval-data-root ROOT`` measures the same on another root's ``--eval-split`` (e.g. the demo world's navtest)
-and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this command's
-output with its defaults (docs/mini-vlm.md; the world's writers and the torch threads set only the speed)::
+and writes ``eval-<root name>-<split>.json``. The shipped model (`diffadapter_agent/pretrain/mini_vlm/`) is this
+command's output with its defaults (docs/mini-vlm.md; the world's writers and the torch threads set only the speed)::
 
     diffadapter-pretrain-vlm --out mini-vlm-pretrain --workers 2 --threads 2
 """
@@ -114,11 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     d = PretrainConfig()
     p = argparse.ArgumentParser(prog="diffadapter-pretrain-vlm", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="mini-vlm-pretrain", help="output folder; re-running resumes (default: %(default)s)")
+    p.add_argument("--out", default="mini-vlm-pretrain",
+                   help="output folder; re-running resumes (default: %(default)s)")
     p.add_argument("--world", default=None, help="an existing dataset root to pretrain on (default: write "
                    "OUT/world from --world-seed)")
-    p.add_argument("--world-seed", type=int, default=WORLD_SEED, help="seed of the pretraining world (default: %(default)s)")
-    p.add_argument("--world-scenes", type=int, default=WORLD_SCENES, help="scenes of the pretraining world (default: %(default)s)")
+    p.add_argument("--world-seed", type=int, default=WORLD_SEED,
+                   help="seed of the pretraining world (default: %(default)s)")
+    p.add_argument("--world-scenes", type=int, default=WORLD_SCENES,
+                   help="scenes of the pretraining world (default: %(default)s)")
     p.add_argument("--world-signals", choices=SIGNAL_RULES, default=WORLD_SIGNALS,
                    help="signal rule of the pretraining world (default: %(default)s, the shipped run's)")
     p.add_argument("--questions", choices=sorted(QUESTION_SETS), default=QUESTIONS,
@@ -134,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="weight-init and batch seed (default: %(default)s)")
-    p.add_argument("--save-every", type=int, default=d.save_every, help="steps between checkpoints (default: %(default)s)")
+    p.add_argument("--save-every", type=int, default=d.save_every,
+                   help="steps between checkpoints (default: %(default)s)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--eval-data-root", default=None, help="dataset root to measure answer accuracy on")
     p.add_argument("--eval-split", default="navtest", help="split of --eval-data-root (default: %(default)s)")

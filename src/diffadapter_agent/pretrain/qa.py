@@ -196,7 +196,8 @@ def answer_sets() -> Dict[str, List[str]]:
         "pedestrians": list(COUNT_WORDS),
         "cyclists": list(COUNT_WORDS),
         "stopped": ["No."] + [f"Yes, {w} {g} ahead." for w in ("a stopped vehicle", "an obstacle") for g in gaps],
-        "action": [f"{lo.capitalize()} and {_LATERAL_TEXT[la]}." for lo, la in itertools.product(LONGITUDINAL, LATERAL)],
+        "action": [f"{lo.capitalize()} and {_LATERAL_TEXT[la]}."
+                   for lo, la in itertools.product(LONGITUDINAL, LATERAL)],
     }
     sets["road_far"] = list(sets["road_near"])
     return {q: sets[q] for q in QUESTION_TYPES}

@@ -1,11 +1,12 @@
 """The mini-VLM's pretraining loop and its teacher-forced evaluation.
 
 Each logged step names its batch's scenes (``log_name/token``), so a run's first steps can be replayed from the
-logs they drew alone (`tests/diffadapter_agent/test_mini_vlm.py`). Loss: Hugging Face's causal-LM cross-entropy (`Qwen3VLForConditionalGeneration(..., labels=...)`), with labels
-on the answer tokens only. Batches are drawn per step from ``default_rng([seed, step])`` (no sampler state), so
-a run resumed from a checkpoint draws exactly the batches an uninterrupted run draws. Checkpoints (model and
-optimizer weights, step) are written to a fresh folder and swapped in by rename; the loss log is truncated to
-the checkpoint's step on resume.
+logs they drew alone (`tests/diffadapter_agent/test_mini_vlm.py`). Loss: Hugging Face's causal-LM cross-entropy
+(`Qwen3VLForConditionalGeneration(..., labels=...)`), with labels on the answer tokens only. Batches are drawn
+per step from ``default_rng([seed, step])`` (no sampler state), so a run resumed from a checkpoint draws exactly
+the batches an uninterrupted run draws. Checkpoints (model and optimizer weights, step) are written to a fresh
+folder and swapped in by rename; the loss log is truncated to the checkpoint's step on resume. A run may start
+from the weights of an earlier mini-VLM (`start_from`, continued pretraining).
 """
 from __future__ import annotations
 
