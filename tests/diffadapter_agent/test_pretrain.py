@@ -169,6 +169,13 @@ def test_command_rejects_bad_input_with_one_line(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "c"), "--world", str(tmp_path / "nowhere")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("diffadapter-pretrain-vlm: error:") and err.count("\n") == 1
+    # an --out whose world was written under other --world-* flags is refused, not relabelled
+    (tmp_path / "w" / "world").mkdir(parents=True)
+    (tmp_path / "w" / "world" / "world.json").write_text(json.dumps(
+        {"config": {"seed": 1001, "n_scenes": 8000, "signals": "clearance"}}))
+    assert main(["--out", str(tmp_path / "w"), "--eval-only"]) == 1
+    err = capsys.readouterr().err
+    assert "written with seed 1001" in err and err.count("\n") == 1
     # an --out whose QA records are of another question set is refused, not mixed
     out = tmp_path / "d"
     out.mkdir()

@@ -156,7 +156,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.world_seed == 0 and args.world is None:
             raise ValueError("--world-seed 0 is the demo world's seed: pretraining must not see its navtest")
         root = Path(args.world) if args.world else out / "world"
-        if args.world is None:
+        if args.world is None and (root / "world.json").is_file():  # written by an earlier run into OUT
+            written = json.loads((root / "world.json").read_text())["config"]
+            asked = {"seed": args.world_seed, "n_scenes": args.world_scenes, "signals": args.world_signals}
+            if any(written.get(k) != v for k, v in asked.items()):
+                raise ValueError(f"{root} was written with seed {written.get('seed')}, {written.get('n_scenes')} "
+                                 f"scenes, {written.get('signals')} signals, not the --world-* asked; use another "
+                                 "--out or the same --world-* flags")
+            print(f"== pretraining world: reusing {root} (seed {args.world_seed})", flush=True)
+        elif args.world is None:
             print(f"== pretraining world -> {root} (seed {args.world_seed}, {args.world_scenes} scenes, "
                   f"{args.world_signals} signals)", flush=True)
             write_pretrain_world(root, args.world_seed, args.world_scenes, args.workers, args.world_signals)
