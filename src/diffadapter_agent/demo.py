@@ -34,7 +34,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
@@ -50,9 +50,12 @@ from .pretrain import shipped_model_dir
 from .training.sft import TrainConfig, train
 
 # (run name, pdms-eval agent): the two DiffAdapter runs share the agent class, their checkpoints differ
-AGENTS = (("diffadapter", "diffadapter"), ("final_cache", "diffadapter"), ("constant_velocity", "constant_velocity"),
-          ("ego_status_mlp", "ego_status_mlp"), ("log_replay", "log_replay"), ("pdm_closed", "pdm_closed"))
-LABELS = {"diffadapter": "DiffAdapterVLA (trained)", "final_cache": "final-cache, outside VLM (trained)",
+AGENTS = (("diffadapter", "diffadapter"), ("diffadapter_rft", "diffadapter"), ("final_cache", "diffadapter"),
+          ("constant_velocity", "constant_velocity"), ("ego_status_mlp", "ego_status_mlp"),
+          ("log_replay", "log_replay"), ("pdm_closed", "pdm_closed"))
+TRAINED = ("diffadapter", "diffadapter_rft", "final_cache")  # runs of this demo, evaluated when they exist
+LABELS = {"diffadapter": "DiffAdapterVLA (trained)", "diffadapter_rft": "DiffAdapterVLA (SFT + DiffGRPO)",
+          "final_cache": "final-cache, outside VLM (trained)",
           "constant_velocity": "constant velocity", "ego_status_mlp": "ego-status MLP (trained)",
           "log_replay": "log replay (privileged)", "pdm_closed": "PDM-Closed (privileged)"}
 MINI = "mini"  # the shipped pretrained mini driving-VLM (diffadapter_agent/pretrain/mini_vlm)
@@ -63,6 +66,48 @@ def resolve_backbone(name: str) -> str:
     if name != MINI:
         return name
     return str(shipped_model_dir())
+
+
+@dataclass(frozen=True)
+class DiffGRPORecipe:
+    """DiffGRPO after the demo's SFT (`diffadapter-demo --rft`, and the trend study's `diffgrpo` run): the settings of
+    scripts/rft_experiment.py (DDIM chains, eta 1, std floor 0.04, reward weights 5:5:2, BC 0.1, eps-MSE anchor
+    0.05), with the camera, the world's seed as the RFT seed and the frozen-VLM caches kept across steps. The runs
+    of docs/mini-vlm.md ("SFT + DiffGRPO") were made with exactly these settings."""
+
+    epochs: int = 2  # passes over navtrain
+    steps: Optional[int] = None  # step cap (None: all epochs)
+    scenes_per_step: int = 8
+    group_size: int = 8  # G samples per scene
+    lr: float = 1e-4
+    min_lr: float = 1e-5
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "scenes_per_step", "group_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--rft-{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.group_size < 2:
+            raise ValueError(f"--rft-group-size must be >= 2 (GRPO normalises within a group), got {self.group_size}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"--rft-steps must be >= 1, got {self.steps}")
+
+    def cli_flags(self, seed: int) -> List[str]:
+        """The `diffadapter-rft` flags of this recipe (besides the paths)."""
+        flags = ["--split", "navtrain", "--epochs", str(self.epochs), "--scenes-per-step", str(self.scenes_per_step),
+                 "--group-size", str(self.group_size), "--lr", f"{self.lr!r}", "--min-lr", f"{self.min_lr!r}",
+                 "--seed", str(seed), "--condition-cache-scenes", "100000", "--chain-method", "ddim", "--eta", "1",
+                 "--min-std", "0.04", "--bc-weight", "0.1", "--ref-weight", "0.05", "--reward-weights", "5,5,2"]
+        return flags + (["--max-steps", str(self.steps)] if self.steps is not None else [])
+
+    def run_config(self, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path,
+                   progress: Optional[bool] = None):
+        """The `RunConfig` that `diffadapter-rft` builds from `cli_flags`: the documented command line and the
+        run are one config."""
+        from .training.rft_cli import build_parser, config_from_args
+
+        argv = ["--sft-checkpoint", str(sft), "--data-root", str(data_root), "--exp-root", str(exp_root),
+                "--out", str(out), *self.cli_flags(seed)]
+        return replace(config_from_args(build_parser().parse_args(argv)), progress=progress)
 
 
 @dataclass(frozen=True)
@@ -100,6 +145,8 @@ class DemoConfig:
     workers: int = 2
     plots: int = 2  # BEV pictures of the K best and K worst navtest scenes of the trained agent
     progress: Optional[bool] = None
+    # DiffGRPO after the agent's SFT (`--rft`), evaluated as one more row; None: SFT only (the 15-minute demo)
+    rft: Optional[DiffGRPORecipe] = None
 
     def __post_init__(self) -> None:  # bad values fail here, not after minutes of world writing and training
         for name in ("scenes", "train_steps", "batch_size", "workers"):
@@ -211,6 +258,32 @@ def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str,
     return done
 
 
+def rft_stage(cfg: DemoConfig, data_root: Path, out: Path, sft: Path) -> Path:
+    """DiffGRPO (`cfg.rft`) from the agent's SFT run `sft` into `runs/diffadapter-rft` (resumes there, a finished
+    run is kept) with `workers` torch threads; returns its checkpoint. The scoring caches of navtrain are built
+    below `out` on first use, in `workers` processes."""
+    from .training.rft.run import run_rft
+
+    if cfg.rft is None:
+        raise ValueError("rft_stage needs a DiffGRPO recipe (cfg.rft)")
+    run = replace(cfg.rft.run_config(cfg.seed, sft, data_root, out, out / "runs" / "diffadapter-rft", cfg.progress),
+                  cache_workers=cfg.workers)  # the scoring caches do not depend on how many processes build them
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.workers)  # the result depends on --workers, not on the machine's cores
+    try:
+        result = run_rft(run)
+    finally:
+        torch.set_num_threads(threads)
+    if result.checkpoint is None:
+        raise RuntimeError("DiffGRPO wrote no checkpoint")
+    summary = result.summary or {}
+    first, last = summary.get("reward_first_epoch"), summary.get("reward_last_epoch")
+    print(f"   {summary.get('steps', result.steps)} DiffGRPO steps of {cfg.rft.scenes_per_step} scenes x "
+          f"G = {cfg.rft.group_size}" + (f", navtrain reward {first:.3f} (first epoch) -> {last:.3f} (last)"
+                                          if first is not None and last is not None else ""))
+    return Path(result.checkpoint)
+
+
 def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
     if (ckpt / "model.safetensors").exists():
         print(f"   reusing {ckpt}")
@@ -228,7 +301,7 @@ def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
 def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints: Dict[str, Path]) -> tuple:
     summaries, pictures, csvs = {}, [], {}
     for name, agent in AGENTS:
-        if name == "final_cache" and name not in checkpoints:
+        if name in TRAINED and name not in checkpoints:
             continue
         result = evaluate(EvalConfig(
             split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
@@ -248,7 +321,7 @@ def margins_over_mlp(data_root: Path, csvs: Dict[str, Path], seed: int = 0) -> D
     logs = split_logs(data_root, "navtest")
     mlp = read_scores(csvs["ego_status_mlp"])
     return {name: paired_log_bootstrap(read_scores(csvs[name]), mlp, logs, seed=seed)
-            for name in ("diffadapter", "final_cache") if name in csvs}
+            for name in TRAINED if name in csvs}
 
 
 def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
@@ -257,18 +330,24 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
     data_root = out / "data"
-    t = _stage(f"1/4 synthetic world -> {data_root}")
+    stages = iter(range(1, 6 if cfg.rft is not None else 5))
+    of = 5 if cfg.rft is not None else 4
+    t = _stage(f"{next(stages)}/{of} synthetic world -> {data_root}")
     write_world_stage(cfg, data_root)
     _done(t)
-    t = _stage(f"2/4 training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain"
+    t = _stage(f"{next(stages)}/{of} training DiffAdapterVLA on the frozen {cfg.backbone} VLM on synthetic navtrain"
                + ("" if cfg.backbone == "tiny" else ", and the final-cache baseline (adapters outside the same VLM)"))
     checkpoints = train_agents_stage(cfg, data_root, out)
     agent_run = checkpoints["diffadapter"]
     _done(t)
-    t = _stage("3/4 training the ego-status MLP baseline on synthetic navtrain")
+    if cfg.rft is not None:
+        t = _stage(f"{next(stages)}/{of} DiffGRPO on synthetic navtrain from the agent's SFT checkpoint")
+        checkpoints["diffadapter_rft"] = rft_stage(cfg, data_root, out, agent_run)
+        _done(t)
+    t = _stage(f"{next(stages)}/{of} training the ego-status MLP baseline on synthetic navtrain")
     mlp = train_mlp_stage(cfg, data_root, out / "runs" / "ego-status-mlp")
     _done(t)
-    t = _stage("4/4 pdms-eval --split navtest for the trained agent and the baselines")
+    t = _stage(f"{next(stages)}/{of} pdms-eval --split navtest for the trained agents and the baselines")
     checkpoints["ego_status_mlp"] = mlp
     summaries, pictures, csvs = evaluate_stage(cfg, data_root, out, checkpoints)
     margins = margins_over_mlp(data_root, csvs, cfg.seed)
@@ -284,7 +363,9 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     total = time.monotonic() - started
     print(f"\ndemo finished in {total / 60:.1f} min; outputs in {out}")
     (out / "demo_summary.json").write_text(json.dumps({"minutes": total / 60, "seed": cfg.seed,
-                                                       "backbone": cfg.backbone, "summaries": summaries,
+                                                       "backbone": cfg.backbone,
+                                                       "rft": asdict(cfg.rft) if cfg.rft is not None else None,
+                                                       "summaries": summaries,
                                                        "margins_over_mlp": {k: asdict(m) for k, m in margins.items()},
                                                        "pictures": [str(p) for p in pictures]}, indent=2) + "\n")
     return summaries
@@ -305,11 +386,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimizer steps of each DiffAdapter agent (default: %(default)s)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate of the tiny agent (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=d.workers, help="processes for the world, the evaluation and, on a pretrained backbone, the two trainings "
-                        "side by side (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=d.workers,
+                   help="processes for the world, the evaluation and, on a pretrained backbone, the two trainings side "
+                        "by side; torch threads of DiffGRPO (default: %(default)s)")
     p.add_argument("--plots", type=int, default=d.plots, help="BEV pictures of the K best/worst scenes (default: 2)")
     p.add_argument("--no-slot-readout", action="store_true",
                    help="do not read the VLM's scene-slot answers into g_t (default: read them when it has slots)")
+    p.add_argument("--rft", action="store_true",
+                   help="after SFT, fine-tune the agent with DiffGRPO on navtrain (the recipe of docs/mini-vlm.md, "
+                        "'SFT + DiffGRPO': 2 epochs of 8 scenes x G = 8; about 10 more CPU minutes) and evaluate it "
+                        "as one more row")
+    p.add_argument("--rft-steps", type=int, default=None,
+                   help="with --rft: stop DiffGRPO after this many steps (default: its 2 epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -317,10 +405,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.rft_steps is not None and not args.rft:
+            raise ValueError("--rft-steps needs --rft")
         cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, backbone=args.backbone,
                          train_steps=args.train_steps, batch_size=args.batch_size, lr=args.lr,
                          workers=args.workers, plots=args.plots, progress=False if args.no_progress else None,
-                         slot_readout=False if args.no_slot_readout else None)
+                         slot_readout=False if args.no_slot_readout else None,
+                         rft=DiffGRPORecipe(steps=args.rft_steps) if args.rft else None)
         run_demo(cfg)
     except KeyboardInterrupt:
         print("diffadapter-demo: interrupted; run it again to continue where it stopped", file=sys.stderr)

@@ -42,7 +42,7 @@ from pdms.atomic_files import atomic_path, atomic_write_text
 
 from navsim_bridge.compare import pooled, read_scores, split_logs
 
-from .demo import DemoConfig, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
+from .demo import DemoConfig, DiffGRPORecipe, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
 from .model.checkpoint import directory_checksum
 
 STUDIES = ("baseline", "ablation", "interfaces", "k_sweep", "denoising", "diffgrpo")
@@ -303,12 +303,14 @@ class TrendsConfig:
     studies: Tuple[str, ...] = STUDIES
     k_values: Tuple[int, ...] = (1, 2, 3, 4, 5)  # K sweep (the mini-VLM has 6 text layers, DeepStack after 0)
     demo: DemoConfig = DemoConfig(backbone="mini")  # world size, SFT recipe and step budget (`train_steps`)
-    rft_epochs: int = 2  # DiffGRPO passes over navtrain (scripts/rft_experiment.py's setting)
-    rft_steps: Optional[int] = None  # DiffGRPO step cap (None: all epochs)
-    rft_scenes_per_step: int = 8
-    rft_group_size: int = 8
-    rft_lr: float = 1e-4
-    rft_min_lr: float = 1e-5
+    # the `diffgrpo` run's DiffGRPO (`DiffGRPORecipe`, the demo's `--rft`); fields of their own so that the saved
+    # summaries keep their keys
+    rft_epochs: int = DiffGRPORecipe.epochs
+    rft_steps: Optional[int] = DiffGRPORecipe.steps
+    rft_scenes_per_step: int = DiffGRPORecipe.scenes_per_step
+    rft_group_size: int = DiffGRPORecipe.group_size
+    rft_lr: float = DiffGRPORecipe.lr
+    rft_min_lr: float = DiffGRPORecipe.min_lr
     threads: Optional[int] = None  # torch threads (None: torch's default)
     command: str = ""  # the command line, for the report
 
@@ -322,14 +324,12 @@ class TrendsConfig:
             raise ValueError(f"--studies must name some of {', '.join(STUDIES)}; got {', '.join(unknown) or 'none'}")
         if any(k < 1 for k in self.k_values):
             raise ValueError(f"--k-values must be >= 1, got {list(self.k_values)}")
-        for name in ("rft_epochs", "rft_scenes_per_step", "rft_group_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.rft_group_size < 2:
-            raise ValueError(f"--rft-group-size must be >= 2 (GRPO normalises within a group), got "
-                             f"{self.rft_group_size}")
-        if self.rft_steps is not None and self.rft_steps < 1:
-            raise ValueError(f"--rft-steps must be >= 1, got {self.rft_steps}")
+        self.rft  # builds the DiffGRPORecipe, so bad DiffGRPO settings fail here
+
+    @property
+    def rft(self) -> DiffGRPORecipe:
+        return DiffGRPORecipe(epochs=self.rft_epochs, steps=self.rft_steps, scenes_per_step=self.rft_scenes_per_step,
+                              group_size=self.rft_group_size, lr=self.rft_lr, min_lr=self.rft_min_lr)
 
     @property
     def reference_k(self) -> int:
@@ -379,32 +379,11 @@ def _evaluate(cfg: TrendsConfig, checkpoint: Path, data_root: Path, exp_root: Pa
     return {k: float(v) for k, v in result.summary.items() if isinstance(v, (int, float))}
 
 
-def rft_cli_flags(cfg: TrendsConfig, seed: int) -> List[str]:
-    """The `diffadapter-rft` flags (besides the paths) of the `diffgrpo` run: DiffGRPO with
-    scripts/rft_experiment.py's settings (DDIM chains, eta 1, floor 0.04, reward weights 5:5:2, BC 0.1, eps-MSE
-    anchor 0.05), with the camera, the world's seed as the RFT seed, frozen-VLM caches kept across steps."""
-    flags = ["--split", "navtrain", "--epochs", str(cfg.rft_epochs), "--scenes-per-step", str(cfg.rft_scenes_per_step),
-             "--group-size", str(cfg.rft_group_size), "--lr", f"{cfg.rft_lr!r}", "--min-lr", f"{cfg.rft_min_lr!r}",
-             "--seed", str(seed), "--condition-cache-scenes", "100000", "--chain-method", "ddim", "--eta", "1",
-             "--min-std", "0.04", "--bc-weight", "0.1", "--ref-weight", "0.05", "--reward-weights", "5,5,2"]
-    return flags + (["--max-steps", str(cfg.rft_steps)] if cfg.rft_steps is not None else [])
-
-
-def rft_run_config(cfg: TrendsConfig, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path):
-    """The `RunConfig` of the `diffgrpo` run from `sft`: what `diffadapter-rft` builds from `rft_cli_flags`, so the
-    documented command line and the study's run are one config."""
-    from .training.rft_cli import build_parser, config_from_args
-
-    argv = ["--sft-checkpoint", str(sft), "--data-root", str(data_root), "--exp-root", str(exp_root),
-            "--out", str(out), *rft_cli_flags(cfg, seed)]
-    return replace(config_from_args(build_parser().parse_args(argv)), progress=cfg.demo.progress)
-
-
 def _rft(cfg: TrendsConfig, seed: int, sft: Path, data_root: Path, exp_root: Path, out: Path) -> Path:
-    """Run the `diffgrpo` run (`rft_run_config`); resumes in `out`."""
+    """Run the `diffgrpo` run (`DiffGRPORecipe.run_config`); resumes in `out`."""
     from .training.rft.run import run_rft
 
-    result = run_rft(rft_run_config(cfg, seed, sft, data_root, exp_root, out))
+    result = run_rft(cfg.rft.run_config(seed, sft, data_root, exp_root, out, cfg.demo.progress))
     if result.checkpoint is None:
         raise RuntimeError("DiffGRPO wrote no checkpoint")
     return Path(result.checkpoint)

@@ -224,6 +224,15 @@ def test_demo_bad_numbers_fail_before_any_work(capsys, tmp_path, flag, value, ex
     assert expected in line and not (tmp_path / "demo").exists()
 
 
+@pytest.mark.parametrize("args, expected", [
+    (("--rft-steps", "5"), "--rft-steps needs --rft"),
+    (("--rft", "--rft-steps", "0"), "--rft-steps must be >= 1"),
+])
+def test_demo_bad_rft_options_fail_before_any_work(capsys, tmp_path, args, expected):
+    line = demo(capsys, "--out", tmp_path / "demo", *args)
+    assert expected in line and not (tmp_path / "demo").exists()
+
+
 def test_demo_out_is_a_file(capsys, tmp_path):
     (tmp_path / "demo").write_text("x")
     line = demo(capsys, "--out", tmp_path / "demo")

@@ -143,3 +143,42 @@ def test_a_failing_side_by_side_training_is_an_error_of_the_demo(small_synth_wor
                      workers=2, progress=False)
     with pytest.raises((OSError, ValueError)):
         train_agents_stage(cfg, small_synth_world, tmp_path)
+
+
+@pytest.mark.slow
+def test_demo_with_rft_fine_tunes_the_agent_and_scores_it_as_one_more_row(small_synth_world, tmp_path, capsys):
+    """`diffadapter-demo --rft`: DiffGRPO from the agent's SFT checkpoint with the study's recipe, the RFT agent
+    evaluated and compared with the MLP like the SFT agent; a finished DiffGRPO run is kept, and DiffGRPO run again
+    from the same SFT checkpoint gives the same weights."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    from diffadapter_agent.demo import DemoConfig, DiffGRPORecipe, rft_stage, run_demo
+
+    out = tmp_path / "demo"
+    shutil.copytree(small_synth_world, out / "data")
+    cfg = DemoConfig(out=str(out), backbone="mini", train_steps=2, batch_size=4, warmup_steps=1, mlp_epochs=2,
+                     plots=0, progress=False, rft=DiffGRPORecipe(steps=2, scenes_per_step=2, group_size=2))
+    summaries = run_demo(cfg)
+    printed = capsys.readouterr().out
+    assert "3/5 DiffGRPO" in printed and "5/5 pdms-eval" in printed
+    assert "DiffAdapterVLA (SFT + DiffGRPO) - ego-status MLP: PDMS" in printed
+    assert {"DiffAdapterVLA (trained)", "DiffAdapterVLA (SFT + DiffGRPO)"} <= set(summaries)
+    rft = out / "runs" / "diffadapter-rft"
+    config = json.loads((rft / "rft_config.json").read_text())
+    assert config["sft_checkpoint"] == str(out / "runs" / "diffadapter") and config["rft"]["seed"] == cfg.seed
+    assert config["rft"]["max_steps"] == 2 and config["rft"]["grpo"]["group_size"] == 2
+    assert json.loads((out / "demo_summary.json").read_text())["rft"]["steps"] == 2
+
+    def weights(run: Path) -> dict:
+        return load_file(str(sorted(run.rglob("*.safetensors"))[-1]))
+
+    sft, tuned = weights(out / "runs" / "diffadapter"), weights(rft)
+    assert any(not torch.equal(sft[k], tuned[k]) for k in sft if k in tuned)  # DiffGRPO moved the weights
+    finished = rft_stage(cfg, out / "data", out, out / "runs" / "diffadapter")  # a finished run is kept
+    assert finished.parent.parent == rft and all(torch.equal(weights(rft)[k], tuned[k]) for k in tuned)
+    shutil.move(rft, tmp_path / "first-rft")  # DiffGRPO again from the same SFT checkpoint: the same weights
+    rft_stage(cfg, out / "data", out, out / "runs" / "diffadapter")
+    again = weights(rft)
+    assert again.keys() == tuned.keys() and all(torch.equal(again[k], tuned[k]) for k in tuned)

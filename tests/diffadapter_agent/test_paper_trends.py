@@ -214,7 +214,7 @@ def test_the_diffgrpo_run_is_a_diffadapter_rft_command(tmp_path):
                           grpo=GRPOConfig(group_size=cfg.rft_group_size),
                           anchors=AnchorConfig(bc_weight=0.1, ref_weight=0.05)),
             reward=RewardConfig(progress_weight=5.0, ttc_weight=5.0, comfort_weight=2.0))
-        assert pt.rft_run_config(cfg, seed, sft, data, exp, out) == expected
+        assert cfg.rft.run_config(seed, sft, data, exp, out, cfg.demo.progress) == expected
 
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
