@@ -394,8 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do not read the VLM's scene-slot answers into g_t (default: read them when it has slots)")
     p.add_argument("--rft", action="store_true",
                    help="after SFT, fine-tune the agent with DiffGRPO on navtrain (the recipe of docs/mini-vlm.md, "
-                        "'SFT + DiffGRPO': 2 epochs of 8 scenes x G = 8; about 10 more CPU minutes) and evaluate it "
-                        "as one more row")
+                        "'SFT + DiffGRPO': 2 epochs of 8 scenes x G = 8; about 8 more minutes on two cores) and "
+                        "evaluate it as one more row")
     p.add_argument("--rft-steps", type=int, default=None,
                    help="with --rft: stop DiffGRPO after this many steps (default: its 2 epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
