@@ -166,3 +166,27 @@ def test_adapter_stats_measure_the_update_and_the_input():
     assert torch.allclose(stats.update_rms, rms(out - z), atol=1e-12)
     assert torch.allclose(stats.input_rms, rms(z), atol=1e-12)
     assert stats.cross_rms.shape == (2, 3) and (stats.cross_rms > 0).all()
+
+
+def test_the_folded_cross_attention_benchmark_computes_the_adapters_function():
+    """benchmarks/bench_folded_cross_attention.py times a rewrite of the adapter's cross-attention; it must stay the
+    same function as the model's (padding masked, LN affine and every bias acting), or its timing means nothing."""
+    import importlib.util
+    from pathlib import Path
+
+    from diffadapter_agent.model.modules.adapter import DiffAdapter
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_folded_cross_attention.py"
+    spec = importlib.util.spec_from_file_location("bench_folded_cross_attention", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    torch.manual_seed(0)
+    adapter = DiffAdapter(24, dim=16, heads=4, time_dim=8)
+    for param in adapter.parameters():
+        torch.nn.init.normal_(param, std=0.3)
+    condition, query = torch.randn(3, 11, 24), torch.randn(3, 5, 16)
+    valid = torch.arange(11)[None] < torch.tensor([[11], [7], [2]])
+    bias = torch.where(valid, 0.0, torch.finfo(torch.float32).min)[:, None, None, :]
+    expected = adapter.cross_attn(query, adapter.condition_memory(condition), bias)
+    torch.testing.assert_close(bench.folded_cross_attention(adapter, query, condition, bias), expected,
+                               rtol=1e-5, atol=1e-6)
