@@ -330,8 +330,8 @@ def run_demo(cfg: DemoConfig) -> Dict[str, dict]:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
     data_root = out / "data"
-    stages = iter(range(1, 6 if cfg.rft is not None else 5))
-    of = 5 if cfg.rft is not None else 4
+    of = 5 if cfg.rft is not None else 4  # stages
+    stages = iter(range(1, of + 1))
     t = _stage(f"{next(stages)}/{of} synthetic world -> {data_root}")
     write_world_stage(cfg, data_root)
     _done(t)
