@@ -10,6 +10,7 @@ scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks an
 from __future__ import annotations
 
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field, replace
@@ -215,6 +216,21 @@ def score_rows(scoring_scene: Any, poses: np.ndarray, token: str, metric: str) -
 _PROCESS_WORKER: dict[str, Worker] = {}
 
 
+def limit_threads(threads: int) -> None:
+    """At most `threads` compute threads in this process, whether or not torch is imported yet.
+
+    The environment variables only reach a torch imported after them. A spawned worker imports its parent's main
+    module first (`diffadapter-demo`'s imports torch), so torch may already run one thread per core: two workers of
+    two threads on two cores took 4x as long as one worker (a DiffAdapter agent on 175 navtest scenes, 85 s
+    against 20 s).
+    """
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
 def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int, metric: str,
                   threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
     """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
@@ -223,8 +239,7 @@ def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Pa
 
     if parent_pid is not None:
         die_with_parent(parent_pid)
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, str(threads))
+    limit_threads(threads)
     if gpus:  # before anything imports torch in this fresh (spawned) process
         identity = getattr(mp.current_process(), "_identity", ()) or (1,)
         os.environ["CUDA_VISIBLE_DEVICES"] = gpus[(identity[0] - 1) % len(gpus)]

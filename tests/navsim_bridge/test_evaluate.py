@@ -1,5 +1,7 @@
 """pdms-eval end to end on a tiny synthetic navtest: CSV format, resume, privileged baselines, errors, workers."""
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -93,6 +95,17 @@ def test_two_worker_processes_give_the_same_rows(world, cv_run, tmp_path):
                                  out=str(tmp_path / "pool"), workers=2, batch_size=2, progress=False))
     key = lambda rows: sorted((r["token"], round(r["score"], 12)) for r in rows)  # noqa: E731
     assert key(result.rows) == key(first.rows)
+
+
+def test_a_worker_limits_the_threads_of_a_torch_its_parent_module_already_imported():
+    # a spawned worker re-imports its parent's main module (diffadapter-demo's imports torch) before the pool's
+    # initializer runs: OMP_NUM_THREADS alone came too late, and two workers ran two threads each on two cores
+    pytest.importorskip("torch")
+    code = ("import torch; from navsim_bridge.eval_workers import limit_threads; limit_threads(3); "
+            "import os; print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["3", "3"]
 
 
 def test_agent_names_and_errors(world, tmp_path, capsys):
