@@ -55,7 +55,35 @@ def test_missing_caches_are_found_and_named(cache_dir):
     assert isinstance(MissingCacheError("x"), ValueError)  # callers that catch ValueError keep working
 
 
+def test_the_tokens_of_a_cache_file_are_decoded_once_until_the_file_changes(cache_dir, monkeypatch):
+    reads = []
+    real = store.read_log_tokens
+    monkeypatch.setattr(store, "read_log_tokens", lambda path: reads.append(path.name.split(".")[0]) or real(path))
+    per_log = {"log-a": ["a1", "a2", "a3"], "log-b": ["b1"]}
+    assert ScoringCache(cache_dir).missing(per_log) == ["a3"]
+    assert ScoringCache(cache_dir).missing(per_log) == ["a3"]  # a new reader, a new evaluation: nothing decoded
+    assert ScoringCache(cache_dir, {"a1": "log-a", "b1": "log-b"}).available() == {"a1", "b1"}
+    assert sorted(reads) == ["log-a", "log-b"]
+    store.write_log(cache_dir, "log-a", [scene_dict(token=t) for t in ("a1", "a2", "a3")])  # rebuilt: read again
+    assert ScoringCache(cache_dir).missing(per_log) == [] and sorted(reads) == ["log-a", "log-a", "log-b"]
+    assert store.log_tokens(cache_dir, "log-z") == frozenset()  # no file yet
+
+
+def test_tokens_are_read_from_a_lines_first_bytes_and_decoded_when_they_are_not_the_writers(tmp_path, monkeypatch):
+    plain = scene_dict(token="t-1")
+    reordered = {"token": "t-2", **{k: v for k, v in scene_dict(token="t-2").items() if k != "token"}}
+    escaped = scene_dict(token='t"3')
+    store.write_log(tmp_path, "log", [plain, reordered, escaped])
+    decoded = []
+    real = store.json.loads
+    monkeypatch.setattr(store.json, "loads", lambda text: decoded.append(text[:12]) or real(text))
+    assert store.read_log_tokens(store.log_file(tmp_path, "log")) == {"t-1", "t-2", 't"3'}
+    assert len(decoded) == 2  # the writers' own line was not decoded
+    assert {s["token"] for s in store.read_log(store.log_file(tmp_path, "log"))} == {"t-1", "t-2", 't"3'}
+
+
 def test_corrupt_cache_file_counts_as_missing_unless_strict(cache_dir):
+    assert ScoringCache(cache_dir).missing({"log-b": ["b1"]}) == []  # its tokens are known, then it breaks
     (cache_dir / "log-b.jsonl.gz").write_bytes(b"not gzip")
     assert ScoringCache(cache_dir).missing({"log-b": ["b1"]}) == ["b1"]
     with pytest.raises(store.CacheStoreError, match="log-b.jsonl.gz is corrupt"):

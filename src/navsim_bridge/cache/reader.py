@@ -121,12 +121,12 @@ class ScoringCache:
     __call__ = scene  # a reader is a token -> Scene loader (e.g. for the RFT reward)
 
     def available(self) -> set[str]:
-        """The tokens of ``log_of`` that have a scoring cache."""
+        """The tokens of ``log_of`` that have a scoring cache. Does not fill the LRU."""
         if self.is_navsim:
             return set(self.navsim_files()) & set(self.log_of)
         have: set[str] = set()
         for log_name in sorted(set(self.log_of.values())):
-            have |= set(self.log(log_name))
+            have |= self._tokens(log_name)
         return have & set(self.log_of)
 
     def missing(self, per_log: Mapping[str, Sequence[str]]) -> list[str]:
@@ -136,11 +136,14 @@ class ScoringCache:
             return [t for tokens in per_log.values() for t in tokens if t not in files]
         missing = []
         for log_name, tokens in per_log.items():
-            have = self._logs.get(log_name)
-            if have is None:
-                have = store.cached_tokens(self.cache_dir, log_name, strict=self.strict)
+            have = self._tokens(log_name)
             missing.extend(t for t in tokens if t not in have)
         return missing
+
+    def _tokens(self, log_name: str) -> set[str] | frozenset[str]:
+        """The tokens of one log's cache file, from the LRU or `store.log_tokens` (which does not fill it)."""
+        decoded = self._logs.get(log_name)
+        return set(decoded) if decoded is not None else store.log_tokens(self.cache_dir, log_name, strict=self.strict)
 
 
 def check_scoring_scene(scene: Scene) -> Scene:

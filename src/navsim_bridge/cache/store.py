@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import re
 import zlib
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -123,6 +124,66 @@ def cached_tokens(cache_dir: Path, log_name: str, strict: bool = False) -> dict[
         if strict:
             raise
         return {}
+
+
+# how this package and pdms write a scenario's first keys; a line that starts otherwise is decoded in full
+_LEADING_TOKEN = re.compile(r'\{"format":"navsim-pdm-scenario","format_version":\d+,"token":"([0-9A-Za-z_.:-]+)",')
+
+
+def read_log_tokens(path: Path) -> frozenset[str]:
+    """The tokens of one cache file without decoding its scenarios (raises CacheStoreError on corruption).
+
+    Decoding a scenario takes ~20 ms (its map), so listing the tokens of NAVSIM's navtest would take minutes; the
+    token is read from a line's first bytes when they are the writers' own, and decoded otherwise. What follows
+    the token is checked when the scenario is read (`read_log`).
+    """
+    path = Path(path)
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as handle:
+            tokens = []
+            for line in handle:
+                if not line.strip():
+                    continue
+                leading = _LEADING_TOKEN.match(line)
+                tokens.append(leading.group(1) if leading else json.loads(line)["token"])
+        return frozenset(tokens)
+    except FileNotFoundError:
+        raise CacheStoreError(f"cache file {path} does not exist") from None
+    except IsADirectoryError:
+        raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
+    except (KeyError, TypeError):
+        raise CacheStoreError(f"cache file {path} is corrupt (a line is not a scenario with a token)") from None
+
+
+_TOKENS: dict[tuple[int, int], tuple[tuple[int, int], frozenset[str]]] = {}  # (dev, inode) -> (size, mtime), tokens
+
+
+def log_tokens(cache_dir: Path, log_name: str, strict: bool = False) -> frozenset[str]:
+    """The tokens of one log's cache file (as :func:`cached_tokens` reads them; empty when absent).
+
+    Remembered per file until it changes (inode, size, mtime; a rewrite replaces the inode): an evaluation, a
+    demo or an RFT run asks again for the same folder.
+    """
+    path = log_file(cache_dir, log_name)
+    try:
+        stat = path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        cached_tokens(cache_dir, log_name, strict=strict)  # strict: raises when cache_dir is not a folder
+        return frozenset()
+    identity, version = (stat.st_dev, stat.st_ino), (stat.st_size, stat.st_mtime_ns)
+    known = _TOKENS.get(identity)
+    if known is not None and known[0] == version:
+        return known[1]
+    try:
+        tokens = read_log_tokens(path)
+    except CacheStoreError:
+        if strict:
+            raise
+        return frozenset()  # unreadable: its tokens count as missing (not remembered: strict must still raise)
+    _TOKENS[identity] = (version, tokens)
+    return tokens
 
 
 def cached_lines(cache_dir: Path, log_name: str) -> dict[str, str]:
