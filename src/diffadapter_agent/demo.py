@@ -7,9 +7,10 @@
    `diffadapter-train`'s loop; on a pretrained VLM also the same model with the paper's final-cache interface
    (`interface="final_only"`: the adapters outside the VLM, all reading its final layer), side by side in a
    second process; and NAVSIM's ego-status MLP baseline, all on the same scenes;
-3. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
+3. fine-tunes the agent with DiffGRPO on navtrain (one epoch; `--no-rft` skips it), the VLM still frozen;
+4. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
    velocity, the ego-status MLP, log replay and PDM-Closed;
-4. prints one PDMS table, the loss curve and the BEV pictures' paths.
+5. prints one PDMS table with each trained agent's margin over the MLP, the loss curve and the BEV pictures' paths.
 
 Every stage keeps its output under `--out` and is skipped or resumed when the demo runs again. The demo's
 training settings differ from the paper's on purpose (docs/demo.md): a tiny model trained for minutes needs
@@ -38,8 +39,11 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
+from navsim_bridge.cache.runner import build_split_cache
 from navsim_bridge.compare import Margin, paired_log_bootstrap, read_scores, split_logs
 from navsim_bridge.evaluate import EvalConfig, evaluate, format_summary_table
+from navsim_bridge.paths import resolve_paths
+from navsim_bridge.scenes import load_split
 from navsim_bridge.synth import FrameOptions, WorldConfig, write_world
 from pdms.parallel import die_with_parent
 
@@ -70,10 +74,11 @@ def resolve_backbone(name: str) -> str:
 
 @dataclass(frozen=True)
 class DiffGRPORecipe:
-    """DiffGRPO after the demo's SFT (`diffadapter-demo --rft`, and the trend study's `diffgrpo` run): the settings of
-    scripts/rft_experiment.py (DDIM chains, eta 1, std floor 0.04, reward weights 5:5:2, BC 0.1, eps-MSE anchor
-    0.05), with the camera, the world's seed as the RFT seed and the frozen-VLM caches kept across steps. The runs
-    of docs/mini-vlm.md ("SFT + DiffGRPO") were made with exactly these settings."""
+    """DiffGRPO after SFT (the demo's stage 3 with `epochs=1`, and the trend study's `diffgrpo` run with these
+    defaults): the settings of scripts/rft_experiment.py (DDIM chains, eta 1, std floor 0.04, reward weights 5:5:2,
+    BC 0.1, eps-MSE anchor 0.05), with the camera, the world's seed as the RFT seed and the frozen-VLM caches kept
+    across steps. The runs of docs/mini-vlm.md ("SFT + DiffGRPO") were made with exactly these settings. The
+    learning rate follows a cosine over the run's steps (epochs x navtrain / scenes_per_step, or `steps`)."""
 
     epochs: int = 2  # passes over navtrain
     steps: Optional[int] = None  # step cap (None: all epochs)
@@ -145,8 +150,9 @@ class DemoConfig:
     workers: int = 2
     plots: int = 2  # BEV pictures of the K best and K worst navtest scenes of the trained agent
     progress: Optional[bool] = None
-    # DiffGRPO after the agent's SFT (`--rft`), evaluated as one more row; None: SFT only (the 15-minute demo)
-    rft: Optional[DiffGRPORecipe] = None
+    # DiffGRPO after the agent's SFT, evaluated as one more row: one epoch of the study's recipe (66 steps on the
+    # demo's navtrain; docs/demo.md); None: SFT only (`--no-rft`)
+    rft: Optional[DiffGRPORecipe] = DiffGRPORecipe(epochs=1)
 
     def __post_init__(self) -> None:  # bad values fail here, not after minutes of world writing and training
         for name in ("scenes", "train_steps", "batch_size", "workers"):
@@ -230,25 +236,40 @@ def _training_process(parent_pid: int) -> None:
     torch.set_num_threads(1)
 
 
+def scoring_caches_stage(data_root: Path, exp_root: Path, splits: Sequence[str]) -> None:
+    """The PDMS scoring caches of `splits` below `exp_root`, built in this process (resumable): what DiffGRPO and
+    `pdms-eval` would otherwise build first. A cache does not depend on the process that builds it."""
+    paths = resolve_paths(str(data_root), None, str(exp_root))
+    for name in splits:
+        split = load_split(name, paths.data_root, paths.devkit_root)
+        build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(),
+                          paths.default_cache_dir(split.name), workers=1, progress=False)
+
+
 def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str, Path]:
     """The DiffAdapter agent and, on a pretrained backbone, the final-cache baseline (the same recipe, the adapters
     outside the VLM). With `workers` >= 2 the two train side by side in two processes of one torch thread each:
-    on two cores that finishes both sooner than one after the other with two threads each (docs/demo.md). A failed
-    or interrupted run ends the other; each is reproducible from its seed and resumes in its folder."""
+    on two cores that finishes both sooner than one after the other with two threads each (docs/demo.md). The
+    baseline's steps are cheaper, so its process then builds the scoring caches of navtrain (for DiffGRPO) and
+    navtest while the agent finishes. A failed or interrupted run ends the other; each is reproducible from its seed
+    and resumes in its folder."""
     runs = {"diffadapter": ("inside", out / "runs" / "diffadapter")}
     if cfg.backbone != "tiny":  # reading a random VLM from outside says nothing about interfaces
         runs["final_cache"] = ("final_only", out / "runs" / "final-cache")
     if len(runs) == 1 or cfg.workers < 2:
         return {name: train_agent_stage(cfg, data_root, run, interface=interface)
                 for name, (interface, run) in runs.items()}
-    print("   training the DiffAdapter agent and the final-cache baseline side by side (progress: the agent's)",
-          flush=True)
+    print("   training the DiffAdapter agent and the final-cache baseline side by side (progress: the agent's); then "
+          "the baseline's process builds the scoring caches", flush=True)
     quiet = replace(cfg, progress=False)
     pool = mp.get_context("spawn").Pool(len(runs), initializer=_training_process, initargs=(os.getpid(),))
     try:
         pending = {name: pool.apply_async(train_agent_stage, (cfg if name == "diffadapter" else quiet, data_root, run,
                                                               interface)) for name, (interface, run) in runs.items()}
+        splits = (["navtrain"] if cfg.rft is not None else []) + ["navtest"]
+        caches = pool.apply_async(scoring_caches_stage, (data_root, out, splits))  # runs once a training is done
         done = {name: result.get() for name, result in pending.items()}
+        caches.get()
     except BaseException:  # Ctrl-C or a failed run: end the other training now (a rerun resumes both)
         pool.terminate()
         raise
@@ -392,12 +413,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", type=int, default=d.plots, help="BEV pictures of the K best/worst scenes (default: 2)")
     p.add_argument("--no-slot-readout", action="store_true",
                    help="do not read the VLM's scene-slot answers into g_t (default: read them when it has slots)")
-    p.add_argument("--rft", action="store_true",
-                   help="after SFT, fine-tune the agent with DiffGRPO on navtrain (the recipe of docs/mini-vlm.md, "
-                        "'SFT + DiffGRPO': 2 epochs of 8 scenes x G = 8; about 8 more minutes on two cores) and "
-                        "evaluate it as one more row")
+    p.add_argument("--no-rft", action="store_true",
+                   help="SFT only: no DiffGRPO stage and no 'SFT + DiffGRPO' row (default: after SFT, DiffGRPO "
+                        "fine-tunes the agent on navtrain, 8 scenes x G = 8 per step, and is evaluated as one more row)")
+    p.add_argument("--rft-epochs", type=int, default=None,
+                   help=f"passes of DiffGRPO over navtrain (default: {d.rft.epochs if d.rft else 1}; the trend "
+                        f"study's DiffGRPO run makes {DiffGRPORecipe().epochs})")
     p.add_argument("--rft-steps", type=int, default=None,
-                   help="with --rft: stop DiffGRPO after this many steps (default: its 2 epochs)")
+                   help="stop DiffGRPO after this many steps; its learning-rate schedule spans them (default: all "
+                        "its epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -405,13 +429,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.rft_steps is not None and not args.rft:
-            raise ValueError("--rft-steps needs --rft")
+        if args.no_rft and (args.rft_steps is not None or args.rft_epochs is not None):
+            raise ValueError("--rft-epochs and --rft-steps set DiffGRPO, which --no-rft turns off")
+        recipe = DemoConfig.rft if args.rft_epochs is None else replace(DemoConfig.rft, epochs=args.rft_epochs)
         cfg = DemoConfig(out=args.out, scenes=args.scenes, seed=args.seed, backbone=args.backbone,
                          train_steps=args.train_steps, batch_size=args.batch_size, lr=args.lr,
                          workers=args.workers, plots=args.plots, progress=False if args.no_progress else None,
                          slot_readout=False if args.no_slot_readout else None,
-                         rft=DiffGRPORecipe(steps=args.rft_steps) if args.rft else None)
+                         rft=None if args.no_rft else replace(recipe, steps=args.rft_steps))
         run_demo(cfg)
     except KeyboardInterrupt:
         print("diffadapter-demo: interrupted; run it again to continue where it stopped", file=sys.stderr)

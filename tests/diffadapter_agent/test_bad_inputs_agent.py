@@ -225,8 +225,10 @@ def test_demo_bad_numbers_fail_before_any_work(capsys, tmp_path, flag, value, ex
 
 
 @pytest.mark.parametrize("args, expected", [
-    (("--rft-steps", "5"), "--rft-steps needs --rft"),
-    (("--rft", "--rft-steps", "0"), "--rft-steps must be >= 1"),
+    (("--no-rft", "--rft-steps", "5"), "--rft-epochs and --rft-steps set DiffGRPO, which --no-rft turns off"),
+    (("--no-rft", "--rft-epochs", "2"), "--rft-epochs and --rft-steps set DiffGRPO, which --no-rft turns off"),
+    (("--rft-steps", "0"), "--rft-steps must be >= 1"),
+    (("--rft-epochs", "0"), "--rft-epochs must be >= 1"),
 ])
 def test_demo_bad_rft_options_fail_before_any_work(capsys, tmp_path, args, expected):
     line = demo(capsys, "--out", tmp_path / "demo", *args)

@@ -47,3 +47,16 @@ def test_the_documented_training_command_is_the_demos_config(monkeypatch):
     demo.train_agent_stage(demo.DemoConfig(), Path("diffadapter-demo/data"), run)
     documented, ours = _normalised(made["command"]), _normalised(made["demo"])
     assert documented == ours
+
+
+def test_the_demo_runs_one_epoch_of_diffgrpo_unless_told_otherwise(monkeypatch):
+    made = []
+    monkeypatch.setattr(demo, "run_demo", made.append)
+    for argv in ([], ["--no-rft"], ["--rft-epochs", "2"], ["--rft-steps", "7"]):
+        assert demo.main(["--out", "unused", *argv]) == 0
+    default, off, two, capped = (cfg.rft for cfg in made)
+    assert default == demo.DiffGRPORecipe(epochs=1) and off is None
+    assert two == demo.DiffGRPORecipe(epochs=2)  # the trend study's DiffGRPO run (its class defaults)
+    assert capped == demo.DiffGRPORecipe(epochs=1, steps=7)
+    flags = default.cli_flags(seed=0)
+    assert flags[flags.index("--epochs") + 1] == "1" and "--max-steps" not in flags

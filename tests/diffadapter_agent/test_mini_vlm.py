@@ -113,7 +113,8 @@ def test_demo_agents_on_the_mini_vlm_are_reproducible_from_the_seed(small_synth_
 @pytest.mark.slow
 def test_demo_trains_the_agent_and_the_final_cache_baseline_side_by_side(small_synth_world, tmp_path):
     """On a pretrained backbone with two workers the demo trains both DiffAdapter runs in two processes; each
-    lands in its own folder with its own interface, and a rerun finds them finished and keeps them."""
+    lands in its own folder with its own interface, the scoring caches are built beside them, and a rerun finds
+    them finished and keeps them."""
     from safetensors.torch import load_file
 
     from diffadapter_agent.demo import DemoConfig, train_agents_stage
@@ -125,6 +126,8 @@ def test_demo_trains_the_agent_and_the_final_cache_baseline_side_by_side(small_s
     interfaces = {name: json.loads(sorted(run.rglob("config.json"))[-1].read_text())["config"]["model"]["interface"]
                   for name, run in runs.items()}
     assert interfaces == {"diffadapter": "inside", "final_cache": "final_only"}
+    for split in ("navtrain", "navtest"):  # built by the freed process, for DiffGRPO and the evaluation
+        assert list((tmp_path / "metric_cache" / split).glob("*.jsonl.gz")), split
 
     def weights(run: Path) -> dict:
         return load_file(str(sorted(run.rglob("*.safetensors"))[-1]))
@@ -147,7 +150,7 @@ def test_a_failing_side_by_side_training_is_an_error_of_the_demo(small_synth_wor
 
 @pytest.mark.slow
 def test_demo_with_rft_fine_tunes_the_agent_and_scores_it_as_one_more_row(small_synth_world, tmp_path, capsys):
-    """`diffadapter-demo --rft`: DiffGRPO from the agent's SFT checkpoint with the study's recipe, the RFT agent
+    """`diffadapter-demo`'s stage 3: DiffGRPO from the agent's SFT checkpoint with the study's recipe, the RFT agent
     evaluated and compared with the MLP like the SFT agent; a finished DiffGRPO run is kept, and DiffGRPO run again
     from the same SFT checkpoint gives the same weights."""
     import shutil
