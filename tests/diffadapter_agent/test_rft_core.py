@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 from scipy.stats import norm
 
 from diffadapter_agent.model.diffusion.samplers import StochasticSamplerConfig, chain_log_prob, sample_chain
@@ -217,6 +218,15 @@ def test_ppo_clip_first_update_equals_reinforce(setup):
     for name in grads[0]:
         torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-12, atol=1e-14)
     policy.module.zero_grad(set_to_none=True)
+
+
+def test_frozen_reference_refuses_a_trainable_parameter_tied_to_another_name():
+    # the reference swaps its tensors by name without searching for ties (that search walked the whole VLM per call)
+    policy = toy_policy(seed=3)
+    policy.module["alias"] = nn.Linear(8, 8)
+    policy.module["alias"].weight = policy.module["history"].weight  # one trainable tensor, two names
+    with pytest.raises(ValueError, match="tied"):
+        FrozenReference(policy)
 
 
 def test_frozen_reference_is_outside_the_state_dict_and_stays_fixed():

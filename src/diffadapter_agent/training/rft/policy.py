@@ -84,6 +84,12 @@ class FrozenReference:
             if tuple(tensors[name].shape) != tuple(p.shape):
                 raise ValueError(f"reference tensor {name} has shape {tuple(tensors[name].shape)}, "
                                  f"parameter has {tuple(p.shape)}")
+        names_of: dict[int, list[str]] = {}
+        for name, p in policy.module.named_parameters(remove_duplicate=False):
+            names_of.setdefault(id(p), []).append(name)
+        tied = [names for names in names_of.values() if len(names) > 1 and any(n in trainable for n in names)]
+        if tied:  # each call swaps the tensors by name only (no search for ties: it walked the whole VLM per call)
+            raise ValueError(f"trainable parameters are tied to others ({tied[0]}); the reference cannot swap them")
         self._policy = policy
         self._invoke = _Invoke(policy.module)
         self._tensors = {f"inner.{name}": t.detach().to(device=trainable[name].device, dtype=trainable[name].dtype)
@@ -96,7 +102,7 @@ class FrozenReference:
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
         with torch.no_grad():
-            return functional_call(self._invoke, self._tensors, (fn, *args), strict=False)
+            return functional_call(self._invoke, self._tensors, (fn, *args), strict=False, tie_weights=False)
 
     def encode(self, features: Any) -> Any:
         """The reference's condition cache of one scene (no grad)."""
