@@ -303,8 +303,8 @@ class TrendsConfig:
     studies: Tuple[str, ...] = STUDIES
     k_values: Tuple[int, ...] = (1, 2, 3, 4, 5)  # K sweep (the mini-VLM has 6 text layers, DeepStack after 0)
     demo: DemoConfig = DemoConfig(backbone="mini")  # world size, SFT recipe and step budget (`train_steps`)
-    # the `diffgrpo` run's DiffGRPO (`DiffGRPORecipe`, the demo's `--rft`); fields of their own so that the saved
-    # summaries keep their keys
+    # the `diffgrpo` run's DiffGRPO (`DiffGRPORecipe`: two epochs, the demo's `--rft-epochs 2`); fields of their own
+    # so that the saved summaries keep their keys
     rft_epochs: int = DiffGRPORecipe.epochs
     rft_steps: Optional[int] = DiffGRPORecipe.steps
     rft_scenes_per_step: int = DiffGRPORecipe.scenes_per_step
