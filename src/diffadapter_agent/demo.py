@@ -415,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do not read the VLM's scene-slot answers into g_t (default: read them when it has slots)")
     p.add_argument("--no-rft", action="store_true",
                    help="SFT only: no DiffGRPO stage and no 'SFT + DiffGRPO' row (default: after SFT, DiffGRPO "
-                        "fine-tunes the agent on navtrain, 8 scenes x G = 8 per step, and is evaluated as one more row)")
+                        "fine-tunes the agent on navtrain, 8 scenes x G = 8 per step, and is evaluated as one more "
+                        "row)")
     p.add_argument("--rft-epochs", type=int, default=None,
                    help=f"passes of DiffGRPO over navtrain (default: {d.rft.epochs if d.rft else 1}; the trend "
                         f"study's DiffGRPO run makes {DiffGRPORecipe().epochs})")
