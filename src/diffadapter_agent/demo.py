@@ -8,8 +8,9 @@
    (`interface="final_only"`: the adapters outside the VLM, all reading its final layer), side by side in a
    second process; and NAVSIM's ego-status MLP baseline, all on the same scenes;
 3. fine-tunes the agent with DiffGRPO on navtrain (one epoch; `--no-rft` skips it), the VLM still frozen;
-4. builds the scoring caches of synthetic navtest and runs `pdms-eval` there for the trained agents, constant
-   velocity, the ego-status MLP, log replay and PDM-Closed;
+4. runs `pdms-eval` on synthetic navtest for the trained agents, constant velocity, the ego-status MLP, log replay
+   and PDM-Closed (the scoring caches of navtest and navtrain are built during stage 2, in the process that the
+   final-cache baseline frees, or else where they are first needed);
 5. prints one PDMS table with each trained agent's margin over the MLP, the loss curve and the BEV pictures' paths.
 
 Every stage keeps its output under `--out` and is skipped or resumed when the demo runs again. The demo's
