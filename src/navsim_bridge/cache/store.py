@@ -24,6 +24,7 @@ import gzip
 import json
 import re
 import zlib
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -60,33 +61,35 @@ def write_log(cache_dir: Path, log_name: str, scenarios: Iterable[dict[str, Any]
     return path
 
 
-def read_log_lines(path: Path) -> dict[str, str]:
-    """Token -> encoded line of one cache file (raises CacheStoreError on corruption)."""
-    path = Path(path)
+@contextmanager
+def _reading(path: Path, *bad_line: type[Exception]) -> Iterator[None]:
+    """Any failure to read the cache file `path` as one CacheStoreError naming it; `bad_line`: further exception
+    types that mean a line is not what it should be."""
     try:
-        with gzip.open(path, "rt", encoding="utf-8") as handle:
-            lines = [line.rstrip("\n") for line in handle if line.strip()]
-        return {json.loads(line)["token"]: line for line in lines}
+        yield
     except FileNotFoundError:
         raise CacheStoreError(f"cache file {path} does not exist") from None
     except IsADirectoryError:
         raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
-    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError, *bad_line) as err:
         raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
+
+
+def read_log_lines(path: Path) -> dict[str, str]:
+    """Token -> encoded line of one cache file (raises CacheStoreError on corruption)."""
+    path = Path(path)
+    with _reading(path, KeyError, TypeError):
+        with gzip.open(path, "rt", encoding="utf-8") as handle:
+            lines = [line.rstrip("\n") for line in handle if line.strip()]
+        return {json.loads(line)["token"]: line for line in lines}
 
 
 def read_log(path: Path) -> list[dict[str, Any]]:
     """All scenarios of one cache file (raises CacheStoreError naming the file on corruption)."""
     path = Path(path)
-    try:
+    with _reading(path):
         with gzip.open(path, "rt", encoding="utf-8") as handle:
             return [json.loads(line) for line in handle if line.strip()]
-    except FileNotFoundError:
-        raise CacheStoreError(f"cache file {path} does not exist") from None
-    except IsADirectoryError:
-        raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
-    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
 
 
 def cache_files(cache_dir: Path) -> list[Path]:
@@ -138,7 +141,7 @@ def read_log_tokens(path: Path) -> frozenset[str]:
     the token is checked when the scenario is read (`read_log`).
     """
     path = Path(path)
-    try:
+    with _reading(path, KeyError, TypeError):
         with gzip.open(path, "rt", encoding="utf-8") as handle:
             tokens = []
             for line in handle:
@@ -147,14 +150,6 @@ def read_log_tokens(path: Path) -> frozenset[str]:
                 leading = _LEADING_TOKEN.match(line)
                 tokens.append(leading.group(1) if leading else json.loads(line)["token"])
         return frozenset(tokens)
-    except FileNotFoundError:
-        raise CacheStoreError(f"cache file {path} does not exist") from None
-    except IsADirectoryError:
-        raise CacheStoreError(f"cache file {path} is a directory, not a file") from None
-    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CacheStoreError(f"cache file {path} is corrupt ({type(err).__name__}: {err})") from None
-    except (KeyError, TypeError):
-        raise CacheStoreError(f"cache file {path} is corrupt (a line is not a scenario with a token)") from None
 
 
 _TOKENS: dict[tuple[int, int], tuple[tuple[int, int], frozenset[str]]] = {}  # (dev, inode) -> (size, mtime), tokens
