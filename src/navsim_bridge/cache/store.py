@@ -105,14 +105,20 @@ def iter_cache(cache_dir: Path) -> Iterator[dict[str, Any]]:
         yield from read_log(path)
 
 
+def _check_folder(cache_dir: Path) -> None:
+    """CacheStoreError when ``cache_dir`` exists and is not a directory."""
+    if Path(cache_dir).exists() and not Path(cache_dir).is_dir():
+        raise CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
+
+
 def cached_tokens(cache_dir: Path, log_name: str, strict: bool = False) -> dict[str, dict[str, Any]]:
     """Token -> interchange dict of one log's cache file; empty when absent, or unreadable unless ``strict``.
 
     ``strict``: a cache file that exists but cannot be read (corrupt, truncated, a directory, lines that are not
     scenarios) raises :class:`CacheStoreError` naming it, and so does a ``cache_dir`` that is not a directory.
     """
-    if strict and Path(cache_dir).exists() and not Path(cache_dir).is_dir():
-        raise CacheStoreError(f"scoring-cache folder {cache_dir} is not a directory")
+    if strict:
+        _check_folder(cache_dir)
     path = log_file(cache_dir, log_name)
     if not path.exists():
         return {}
@@ -165,7 +171,8 @@ def log_tokens(cache_dir: Path, log_name: str, strict: bool = False) -> frozense
     try:
         stat = path.stat()
     except (FileNotFoundError, NotADirectoryError):
-        cached_tokens(cache_dir, log_name, strict=strict)  # strict: raises when cache_dir is not a folder
+        if strict:
+            _check_folder(cache_dir)
         return frozenset()
     identity, version = (stat.st_dev, stat.st_ino), (stat.st_size, stat.st_mtime_ns)
     known = _TOKENS.get(identity)
