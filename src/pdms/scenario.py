@@ -631,7 +631,7 @@ def _scenario_files(path: "os.PathLike | str") -> list[Path]:
 
 
 @contextlib.contextmanager
-def _gc_paused() -> Iterator[None]:
+def gc_paused() -> Iterator[None]:
     """Pause the cyclic garbage collector while one scenario is parsed and built.
 
     Parsing allocates tens of thousands of lists and dicts that only reference counting frees (JSON has no
@@ -689,7 +689,7 @@ def _iter_dicts(file: Path) -> Iterator[tuple[str, Any, bool]]:
                         yield f"{file}:{lineno}", line, True
             else:
                 try:
-                    with _gc_paused():
+                    with gc_paused():
                         data = json_loads(fh.read())
                 except json.JSONDecodeError as exc:
                     raise ScenarioError(f"{file}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
@@ -732,7 +732,7 @@ def iter_scenarios(path: "os.PathLike | str", require_candidate: bool = False) -
 def file_scenarios(file: Path, require_candidate: bool = False) -> Iterator[Scenario]:
     """The scenarios of one interchange file (.json, .jsonl, .jsonl.gz), in order."""
     for where, item, encoded in _iter_dicts(file):
-        with _gc_paused():  # the parsed object is freed before the collector runs again
+        with gc_paused():  # the parsed object is freed before the collector runs again
             if encoded:
                 item = _decode_line(item, where)
             try:

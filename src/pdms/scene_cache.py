@@ -28,7 +28,7 @@ import numpy as np
 import shapely
 
 from .atomic_files import atomic_write_bytes
-from .scenario import (EgoState, MapObject, Observation, Scenario, Scene, _gc_paused, _scenario_files,
+from .scenario import (EgoState, MapObject, Observation, Scenario, Scene, gc_paused, _scenario_files,
                        file_scenarios)
 
 CACHE_FORMAT = 1  # bump when the layout or the parsed objects change
@@ -157,7 +157,7 @@ def read_entry(entry: Path) -> list[Scenario] | None:
     try:
         with np.load(entry, allow_pickle=False) as data:
             a = {name: data[name] for name in data.files}
-        with _gc_paused():  # tens of thousands of new objects, no cycles
+        with gc_paused():  # tens of thousands of new objects, no cycles
             return _scenarios(a)
     except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile, EOFError):
         return None

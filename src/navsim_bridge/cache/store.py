@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from pdms.atomic_files import atomic_write_bytes
+from pdms.scenario import gc_paused, json_loads
 
 SUFFIX = ".jsonl.gz"
 FAILURES_FILE = "failures.tsv"
@@ -89,7 +90,9 @@ def read_log(path: Path) -> list[dict[str, Any]]:
     path = Path(path)
     with _reading(path):
         with gzip.open(path, "rt", encoding="utf-8") as handle:
-            return [json.loads(line) for line in handle if line.strip()]
+            lines = [line for line in handle if line.strip()]
+        with gc_paused():  # each line is a tree of dicts and lists without cycles: nothing for the collector
+            return [json_loads(line) for line in lines]
 
 
 def cache_files(cache_dir: Path) -> list[Path]:
