@@ -27,6 +27,7 @@ scenes (no logs held out for a validation loss).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -42,6 +43,7 @@ import torch
 
 from navsim_bridge.cache.runner import build_split_cache
 from navsim_bridge.compare import Margin, paired_log_bootstrap, read_scores, split_logs
+from navsim_bridge.eval_workers import LocalPool
 from navsim_bridge.evaluate import EvalConfig, evaluate, format_summary_table
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import load_split
@@ -321,19 +323,23 @@ def train_mlp_stage(cfg: DemoConfig, data_root: Path, ckpt: Path) -> Path:
 
 
 def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints: Dict[str, Path]) -> tuple:
+    """pdms-eval on navtest of every agent; with `workers` >= 2 one pool of that many processes runs them all, one
+    agent after the other (each process starts and imports torch once, not once per agent)."""
     summaries, pictures, csvs = {}, [], {}
-    for name, agent in AGENTS:
-        if name in TRAINED and name not in checkpoints:
-            continue
-        result = evaluate(EvalConfig(
-            split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
-            data_root=str(data_root), exp_root=str(exp_root), workers=cfg.workers,
-            out=str(exp_root / "pdms_eval" / f"{name}-navtest"),  # the two DiffAdapter runs share one agent class
-            plots=cfg.plots if name == "diffadapter" else 0, progress=cfg.progress))
-        summaries[LABELS[name]] = result.summary
-        csvs[name] = result.csv_path
-        pictures.extend(result.plots)
-        print(f"   {LABELS[name]}: PDMS {100 * result.summary['PDMS']:.1f} ({result.csv_path})", flush=True)
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(LocalPool(cfg.workers)) if cfg.workers > 1 else None
+        for name, agent in AGENTS:
+            if name in TRAINED and name not in checkpoints:
+                continue
+            result = evaluate(EvalConfig(
+                split="navtest", agent=agent, checkpoint=str(checkpoints[name]) if name in checkpoints else None,
+                data_root=str(data_root), exp_root=str(exp_root), workers=cfg.workers,
+                out=str(exp_root / "pdms_eval" / f"{name}-navtest"),  # the two DiffAdapter runs share a class
+                plots=cfg.plots if name == "diffadapter" else 0, progress=cfg.progress), pool=pool)
+            summaries[LABELS[name]] = result.summary
+            csvs[name] = result.csv_path
+            pictures.extend(result.plots)
+            print(f"   {LABELS[name]}: PDMS {100 * result.summary['PDMS']:.1f} ({result.csv_path})", flush=True)
     return summaries, pictures, csvs
 
 

@@ -9,6 +9,7 @@ scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks an
 """
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 import time
@@ -212,8 +213,8 @@ def score_rows(scoring_scene: Any, poses: np.ndarray, token: str, metric: str) -
     return result_rows(score_trajectory(scoring_scene, poses), [token]), None
 
 
-# Per-process worker for the process-pool backend.
-_PROCESS_WORKER: dict[str, Worker] = {}
+# The process-pool backend's state in each worker process: the Worker of the evaluation it runs now.
+_PROCESS_WORKER: dict[str, Any] = {}
 
 
 def limit_threads(threads: int) -> None:
@@ -231,10 +232,8 @@ def limit_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Path, batch_size: int, metric: str,
-                  threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
-    """Pool initializer. An agent that cannot be built (bad checkpoint, device, ...) must not break the pool
-    (`BrokenProcessPool` hides the reason): the error is kept and raised by every task, so the parent reports it."""
+def _init_process(threads: int, gpus: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
+    """Pool initializer: the process's threads and GPU, and its end with the parent."""
     import multiprocessing as mp
 
     if parent_pid is not None:
@@ -243,14 +242,20 @@ def _init_process(spec: AgentSpec, split: Split, paths: DataPaths, cache_dir: Pa
     if gpus:  # before anything imports torch in this fresh (spawned) process
         identity = getattr(mp.current_process(), "_identity", ()) or (1,)
         os.environ["CUDA_VISIBLE_DEVICES"] = gpus[(identity[0] - 1) % len(gpus)]
-    try:
-        _PROCESS_WORKER["worker"] = Worker(spec, split, paths, cache_dir, batch_size, metric)
-    except Exception as err:  # noqa: BLE001 - reported by _run_in_process
-        message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
-        _PROCESS_WORKER["error"] = EvaluationError(message or type(err).__name__)
 
 
-def _run_in_process(task: LogTask) -> TaskResult:
+def _run_in_process(job: int, make_worker: tuple, task: LogTask) -> TaskResult:
+    """One task of evaluation `job`. The process builds that evaluation's Worker at its first task (dropping the
+    previous evaluation's). An agent that cannot be built (bad checkpoint, device, ...) fails every task of its
+    evaluation with the same EvaluationError, which the parent reports."""
+    if _PROCESS_WORKER.get("job") != job:
+        _PROCESS_WORKER.clear()  # the previous agent is freed before the next one is built
+        _PROCESS_WORKER["job"] = job
+        try:
+            _PROCESS_WORKER["worker"] = Worker(*make_worker)
+        except Exception as err:  # noqa: BLE001 - raised by every task of this job
+            message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+            _PROCESS_WORKER["error"] = EvaluationError(message or type(err).__name__)
     if "error" in _PROCESS_WORKER:
         raise _PROCESS_WORKER["error"]
     return _PROCESS_WORKER["worker"].run(task)
@@ -268,21 +273,39 @@ class _RayWorker:  # wrapped with ray.remote lazily
 # ------------------------------------------------------------------------------------------------ backends
 
 
-def iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
-                gpus: tuple[str, ...] = ()) -> Iterable[TaskResult]:
-    if workers == 1 or len(tasks) <= 1:
-        worker = Worker(*make_worker)
-        for task in tasks:
-            yield worker.run(task)
-        return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+class LocalPool:
+    """Spawned worker processes that run the tasks of one evaluation after another (`run`).
 
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    # spawn, not fork: agents hold torch state and threads that must not be forked.
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
-                             initializer=_init_process, initargs=(*make_worker, threads, tuple(gpus), os.getpid())) as pool:
-        futures = [pool.submit(_run_in_process, task) for task in tasks]
+    Each process imports torch and the agents' modules once and keeps them, so a caller that evaluates several
+    agents (`diffadapter-demo`: seven) pays for starting the processes once, not once per agent. A process
+    builds an evaluation's agent at its first task of that evaluation. Spawned, not forked: agents hold torch
+    state and threads that must not be forked. The processes end with the pool (`close`, or leaving a ``with``
+    block) and with their parent.
+
+    Args:
+        workers: processes.
+        gpus: worker k sees only GPU ``gpus[k % len(gpus)]`` (CUDA_VISIBLE_DEVICES).
+        threads: compute threads per process (default: the cores shared out, at least 1).
+    """
+
+    def __init__(self, workers: int, gpus: tuple[str, ...] = (), threads: int | None = None) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        if workers < 1:
+            raise EvaluationError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+        threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // workers)
+        self._executor = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_process, initargs=(threads, tuple(gpus), os.getpid()))
+        self._jobs = itertools.count()
+
+    def run(self, tasks: Sequence[LogTask], make_worker: tuple) -> Iterable[TaskResult]:
+        """The results of one evaluation's tasks, as they finish; `make_worker`: `Worker`'s arguments."""
+        from concurrent.futures import as_completed
+
+        job = next(self._jobs)
+        futures = [self._executor.submit(_run_in_process, job, make_worker, task) for task in tasks]
         try:
             for future in as_completed(futures):
                 yield future.result()
@@ -290,6 +313,28 @@ def iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
             for f in futures:
                 f.cancel()
             raise
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "LocalPool":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
+               gpus: tuple[str, ...] = ()) -> Iterable[TaskResult]:
+    """One evaluation's tasks in this process (`workers` 1, or a single task) or in a pool of its own."""
+    if workers == 1 or len(tasks) <= 1:
+        worker = Worker(*make_worker)
+        for task in tasks:
+            yield worker.run(task)
+        return
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with LocalPool(min(workers, len(tasks)), gpus, threads) as pool:
+        yield from pool.run(tasks, make_worker)
 
 
 RAY_GCS_PORT = 6379  # Ray's default head-node (GCS) port: `ray start --head`

@@ -70,7 +70,7 @@ from .cache.store import CacheStoreError, check_format
 from .cache.build import CacheConfig
 from .cache.reader import ScoringCache, ScoringSceneError, check_scoring_scene, check_serves_metric
 from .cache.runner import build_caches
-from .eval_workers import EvaluationError, LogTask, iter_local, iter_ray, score_trajectory
+from .eval_workers import EvaluationError, LocalPool, LogTask, iter_local, iter_ray, score_trajectory
 from .paths import DataPaths, resolve_paths
 from .scenes import SceneLoader, load_split
 
@@ -195,8 +195,11 @@ def _check_out_dir(out: Path) -> None:
         raise EvaluationError(f"--out {out} exists and is not a directory")
 
 
-def evaluate(cfg: EvalConfig) -> EvalResult:
-    """Run the whole evaluation described by `cfg` (resuming in `out` if it holds an unfinished run)."""
+def evaluate(cfg: EvalConfig, pool: LocalPool | None = None) -> EvalResult:
+    """Run the whole evaluation described by `cfg` (resuming in `out` if it holds an unfinished run).
+
+    `pool`: worker processes shared with other evaluations (`eval_workers.LocalPool`), which then run the agent
+    instead of `cfg.workers` processes of this evaluation's own; ignored with `cfg.ray_address`."""
     from tqdm import tqdm
 
     paths = resolve_paths(cfg.data_root, cfg.maps_root, cfg.exp_root)
@@ -270,9 +273,12 @@ def evaluate(cfg: EvalConfig) -> EvalResult:
     skip = done | set(cache_failures)
     tasks = plan_tasks(per_log, skip, chunk=4 * cfg.batch_size)
     make_worker = (spec, split, paths, cache_dir, cfg.batch_size, cfg.metric)
-    backend = (iter_ray(tasks, make_worker, cfg.ray_address, cfg.workers, cfg.gpus_per_worker, cfg.ray_timeout_s)
-               if cfg.ray_address
-               else iter_local(tasks, make_worker, cfg.workers, cfg.gpus))
+    if cfg.ray_address:
+        backend = iter_ray(tasks, make_worker, cfg.ray_address, cfg.workers, cfg.gpus_per_worker, cfg.ray_timeout_s)
+    elif pool is not None:
+        backend = pool.run(tasks, make_worker)
+    else:
+        backend = iter_local(tasks, make_worker, cfg.workers, cfg.gpus)
     bar = tqdm(total=len(order), initial=len(skip), unit="scene", desc=f"pdms-eval {split.name}",
                disable=None if cfg.progress is None else not cfg.progress, dynamic_ncols=True)
     try:

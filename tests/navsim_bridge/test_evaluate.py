@@ -3,6 +3,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pandas as pd
 import pytest
 
 from navsim_bridge.agent_registry import AgentLoadError, AgentSpec, resolve_agent_path
-from navsim_bridge.eval_workers import camera_request
+from navsim_bridge.eval_workers import LocalPool, camera_request
 from navsim_bridge.evaluate import EvalConfig, EvaluationError, evaluate, format_summary_table
 from navsim_bridge.evaluate_cli import main as cli_main
 from pdms.csv_io import RESULT_COLUMNS
@@ -95,6 +96,25 @@ def test_two_worker_processes_give_the_same_rows(world, cv_run, tmp_path):
                                  out=str(tmp_path / "pool"), workers=2, batch_size=2, progress=False))
     key = lambda rows: sorted((r["token"], round(r["score"], 12)) for r in rows)  # noqa: E731
     assert key(result.rows) == key(first.rows)
+
+
+def test_one_pool_runs_several_evaluations_in_the_same_processes(world, cv_run, tmp_path):
+    """diffadapter-demo evaluates seven agents in one `LocalPool`: each process starts once, builds each agent at
+    its first task, and an agent that cannot be built fails its own evaluation only."""
+    cfg, first = cv_run
+    key = lambda rows: sorted((r["token"], r["score"]) for r in rows)  # noqa: E731
+    replay = evaluate(replace(cfg, agent="log_replay", out=str(tmp_path / "replay-alone"), plots=0))
+    bad_checkpoint = tmp_path / "not-a-checkpoint"
+    bad_checkpoint.mkdir()
+    with LocalPool(2) as pool:
+        cv = evaluate(replace(cfg, out=str(tmp_path / "cv"), plots=0, batch_size=2), pool=pool)
+        processes = set(pool._executor._processes)
+        with pytest.raises(EvaluationError, match="not-a-checkpoint"):
+            evaluate(replace(cfg, agent="ego_status_mlp", checkpoint=str(bad_checkpoint), out=str(tmp_path / "mlp"),
+                             plots=0), pool=pool)
+        again = evaluate(replace(cfg, agent="log_replay", out=str(tmp_path / "replay"), plots=0), pool=pool)
+        assert set(pool._executor._processes) == processes  # no process started again
+    assert key(cv.rows) == key(first.rows) and key(again.rows) == key(replay.rows)
 
 
 def test_a_worker_limits_the_threads_of_a_torch_its_parent_module_already_imported():
