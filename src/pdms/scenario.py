@@ -646,24 +646,31 @@ def gc_paused() -> Iterator[None]:
             gc.enable()
 
 
-_DIGIT_RUN = b"0" * 19  # 19 digits in a row: an integer orjson may not return as Python's json does
-_DIGITS_TO_ZERO = bytes(48 if 48 <= b <= 57 else 120 for b in range(256))  # bytes.translate: digit -> "0"
+# bytes.translate: digit -> "0", "." kept, any other byte -> "x"; then a run of 19 digits that does not follow a
+# "." is the start of a 19-digit integer (or of a float's integer part or exponent): what orjson may return other
+# than Python's json does. Digits after a "." are a float's fraction, which orjson rounds as Python does
+_NUMBER_CLASSES = bytes(48 if 48 <= b <= 57 else 46 if b == 46 else 120 for b in range(256))
+_DIGIT_RUN = b"0" * 19
+_INTEGER_RUN = b"x" + _DIGIT_RUN
 
 
 def json_loads(text: str) -> Any:
     """``json.loads(text)``, exactly: the same objects or the same exception.
 
-    With the optional ``orjson`` installed (``pip install orjson``; about 2x faster on scenario files) it
-    decodes the text when its result is known to equal the standard library's: orjson rounds floats
-    correctly, as Python does, but returns integers beyond 64 bits as floats (rounded differently), so any
-    text with 19 digits in a row goes to ``json.loads``, and so does everything orjson refuses (``NaN``,
-    ``Infinity``, numbers beyond the float range, lone surrogates, deep nesting), which then parses or raises
-    exactly as without orjson."""
-    if orjson is not None and _DIGIT_RUN not in text.encode("utf-8", "surrogatepass").translate(_DIGITS_TO_ZERO):
-        try:
-            return orjson.loads(text)
-        except orjson.JSONDecodeError:
-            pass
+    With the optional ``orjson`` installed (``pip install orjson``; about 4x faster on scoring-cache lines, the
+    collector paused) it decodes the text when its result is known to equal the standard library's: orjson
+    rounds floats correctly, as Python does, but returns integers beyond 64 bits as floats (rounded
+    differently), so a text with 19 digits in a row outside a float's fraction goes to ``json.loads``
+    (fractions of 19 digits and more are common: ``repr`` of 0.0028450643497557582), and so does everything
+    orjson refuses (``NaN``, ``Infinity``, numbers beyond the float range, lone surrogates, deep nesting),
+    which then parses or raises exactly as without orjson."""
+    if orjson is not None:
+        classes = text.encode("utf-8", "surrogatepass").translate(_NUMBER_CLASSES)
+        if _INTEGER_RUN not in classes and not classes.startswith(_DIGIT_RUN):
+            try:
+                return orjson.loads(text)
+            except orjson.JSONDecodeError:
+                pass
     return json.loads(text)
 
 

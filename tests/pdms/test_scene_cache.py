@@ -172,3 +172,20 @@ def test_json_loads_is_json_loads(monkeypatch, with_orjson):
                                               for a, b in zip(back["v"], numbers))
     ints = json.dumps([int(v) for v in rng.integers(-2**63, 2**63 - 1, 200, dtype=np.int64)] + [2**64, -2**70])
     assert _outcome(json_loads, ints) == _outcome(json.loads, ints)
+
+
+def test_json_loads_gives_floats_with_long_fractions_to_orjson(monkeypatch):
+    """repr of a small float has 19 and more digits after the point (0.0028450643497557582); such lines were sent
+    to json.loads, 4x slower, and most scoring-cache lines have them."""
+    if scenario_module.orjson is None:
+        pytest.skip("orjson is not installed")
+    text = '{"x": [0.0028450643497557582, -1.2345678901234567e-05, 0.12345678901234567890123], "n": 12}'
+    expected = json.loads(text)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("json.loads called")
+
+    monkeypatch.setattr(scenario_module.json, "loads", refuse)
+    assert json_loads(text) == expected
+    with pytest.raises(AssertionError, match="json.loads called"):  # a 19-digit integer still goes to json
+        json_loads('{"n": 1234567890123456789}')
