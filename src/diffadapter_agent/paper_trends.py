@@ -27,6 +27,7 @@ reference) is trained once.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import math
@@ -41,6 +42,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 from pdms.atomic_files import atomic_path, atomic_write_text
 
 from navsim_bridge.compare import pooled, read_scores, split_logs
+from navsim_bridge.eval_workers import LocalPool
 
 from .demo import DemoConfig, DiffGRPORecipe, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
 from .model.checkpoint import directory_checksum
@@ -369,13 +371,13 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def _evaluate(cfg: TrendsConfig, checkpoint: Path, data_root: Path, exp_root: Path, out: Path,
-              sampler_steps: Optional[int], agent: str = "diffadapter") -> dict:
+              sampler_steps: Optional[int], agent: str = "diffadapter", pool: Any = None) -> dict:
     from navsim_bridge.evaluate import EvalConfig, evaluate
 
     kwargs = {"sampler": {"num_steps": sampler_steps}} if sampler_steps is not None else {}
     result = evaluate(EvalConfig(split="navtest", agent=agent, checkpoint=str(checkpoint),
                                  agent_kwargs=kwargs, data_root=str(data_root), exp_root=str(exp_root),
-                                 workers=cfg.demo.workers, out=str(out), progress=cfg.demo.progress))
+                                 workers=cfg.demo.workers, out=str(out), progress=cfg.demo.progress), pool=pool)
     return {k: float(v) for k, v in result.summary.items() if isinstance(v, (int, float))}
 
 
@@ -404,8 +406,9 @@ def finished(run_dir: Path, settings: dict) -> Optional[dict]:
     return result
 
 
-def make_run(cfg: TrendsConfig, run: Run, seed: int, seed_dir: Path) -> dict:
-    """Make one (seed, run) in `<run>.partial/`, resuming what is there, and rename it into place when done."""
+def make_run(cfg: TrendsConfig, run: Run, seed: int, seed_dir: Path, pool: Any = None) -> dict:
+    """Make one (seed, run) in `<run>.partial/`, resuming what is there, and rename it into place when done;
+    `pool`: the study's evaluation workers (`navsim_bridge.eval_workers.LocalPool`), None: the run's own."""
     runs_dir = seed_dir / "runs"
     final, partial = runs_dir / run.name, runs_dir / f"{run.name}.partial"
     settings = run_settings(cfg, run, seed)
@@ -439,7 +442,7 @@ def make_run(cfg: TrendsConfig, run: Run, seed: int, seed_dir: Path) -> dict:
     else:
         checkpoint = _rft(cfg, seed, runs_dir / str(run.source) / "train", data_root, seed_dir, partial / "rft")
     summary = _evaluate(cfg, checkpoint, data_root, seed_dir, partial / "eval", run.sampler_steps,
-                        agent="ego_status_mlp" if run.kind == "mlp" else "diffadapter")
+                        agent="ego_status_mlp" if run.kind == "mlp" else "diffadapter", pool=pool)
     result = {"run": run.name, "seed": seed, "settings": settings, "summary": summary,
               "checkpoint": os.path.relpath(checkpoint, partial) if run.kind != "eval" else
               os.path.relpath(checkpoint, runs_dir), "scores": "eval/scores.csv"}
@@ -467,18 +470,21 @@ def run_trends(cfg: TrendsConfig) -> dict:
     started = time.monotonic()
     total, index = len(runs) * len(cfg.seeds), 0
     results: Dict[int, Dict[str, dict]] = {}
-    for seed in cfg.seeds:
-        seed_dir = out / f"seed-{seed}"
-        write_world_stage(replace(cfg.demo, seed=seed), seed_dir / "data")
-        results[seed] = {}
-        for run in runs.values():
-            index += 1
-            t0 = time.monotonic()
-            print(f"[{index}/{total}] seed {seed} {run.name} ({run.kind}) ...", flush=True)
-            results[seed][run.name] = make_run(cfg, run, seed, seed_dir)
-            pdms = 100 * results[seed][run.name]["summary"]["PDMS"]
-            print(f"[{index}/{total}] seed {seed} {run.name}: PDMS {pdms:.1f} "
-                  f"({time.monotonic() - t0:.0f} s; {(time.monotonic() - started) / 60:.1f} min in all)", flush=True)
+    for seed in cfg.seeds:  # the worlds first: their forked writers never see the pool's threads
+        write_world_stage(replace(cfg.demo, seed=seed), out / f"seed-{seed}" / "data")
+    with contextlib.ExitStack() as stack:  # one pool evaluates every run (its processes start once)
+        pool = stack.enter_context(LocalPool(cfg.demo.workers)) if cfg.demo.workers > 1 else None
+        for seed in cfg.seeds:
+            seed_dir = out / f"seed-{seed}"
+            results[seed] = {}
+            for run in runs.values():
+                index += 1
+                t0 = time.monotonic()
+                print(f"[{index}/{total}] seed {seed} {run.name} ({run.kind}) ...", flush=True)
+                results[seed][run.name] = make_run(cfg, run, seed, seed_dir, pool)
+                pdms = 100 * results[seed][run.name]["summary"]["PDMS"]
+                print(f"[{index}/{total}] seed {seed} {run.name}: PDMS {pdms:.1f} ({time.monotonic() - t0:.0f} s; "
+                      f"{(time.monotonic() - started) / 60:.1f} min in all)", flush=True)
     summary = summarize(cfg, results, depth)
     write_report(cfg, summary)
     return summary
