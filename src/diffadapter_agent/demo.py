@@ -239,14 +239,15 @@ def _training_process(parent_pid: int) -> None:
     torch.set_num_threads(1)
 
 
-def scoring_caches_stage(data_root: Path, exp_root: Path, splits: Sequence[str]) -> None:
-    """The PDMS scoring caches of `splits` below `exp_root`, built in this process (resumable): what DiffGRPO and
-    `pdms-eval` would otherwise build first. A cache does not depend on the process that builds it."""
+def scoring_caches_stage(data_root: Path, exp_root: Path, splits: Sequence[str], workers: int = 1) -> None:
+    """The PDMS scoring caches of `splits` below `exp_root`, built in this process or `workers` forked ones
+    (resumable): what DiffGRPO and `pdms-eval` would otherwise build first. A cache does not depend on the
+    process that builds it."""
     paths = resolve_paths(str(data_root), None, str(exp_root))
     for name in splits:
         split = load_split(name, paths.data_root, paths.devkit_root)
         build_split_cache(split, paths.log_dir(split.data_split), paths.require_maps_root(),
-                          paths.default_cache_dir(split.name), workers=1, progress=False)
+                          paths.default_cache_dir(split.name), workers=workers, progress=False)
 
 
 def train_agents_stage(cfg: DemoConfig, data_root: Path, out: Path) -> Dict[str, Path]:

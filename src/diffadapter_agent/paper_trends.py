@@ -1,8 +1,10 @@
 """`diffadapter-paper-trends`: the paper's studies on the synthetic world with the frozen pretrained mini-VLM.
 
-For each seed it writes a synthetic world of that seed (as `diffadapter-demo --seed S` does), trains the demo's
+It first writes, for each seed, a synthetic world of that seed (as `diffadapter-demo --seed S` does) and its
+scoring caches. For each seed it then trains the demo's
 DiffAdapter agent (the reference, "full") and the studies' variants on its navtrain with the demo's recipe,
-evaluates every run on its navtest with `pdms-eval`, and writes a report (Markdown, PNG plots beside it and a
+evaluates every run on its navtest with `pdms-eval` (one pool of `--workers` processes for all the
+evaluations), and writes a report (Markdown, PNG plots beside it and a
 JSON summary) with the paper's numbers beside ours:
 
   baseline    the agent, the final-cache baseline (and DiffGRPO) against NAVSIM's ego-status MLP trained on the
@@ -44,7 +46,8 @@ from pdms.atomic_files import atomic_path, atomic_write_text
 from navsim_bridge.compare import pooled, read_scores, split_logs
 from navsim_bridge.eval_workers import LocalPool
 
-from .demo import DemoConfig, DiffGRPORecipe, resolve_backbone, train_agent_stage, train_mlp_stage, write_world_stage
+from .demo import (DemoConfig, DiffGRPORecipe, resolve_backbone, scoring_caches_stage, train_agent_stage,
+                   train_mlp_stage, write_world_stage)
 from .model.checkpoint import directory_checksum
 
 STUDIES = ("baseline", "ablation", "interfaces", "k_sweep", "denoising", "diffgrpo")
@@ -470,8 +473,11 @@ def run_trends(cfg: TrendsConfig) -> dict:
     started = time.monotonic()
     total, index = len(runs) * len(cfg.seeds), 0
     results: Dict[int, Dict[str, dict]] = {}
-    for seed in cfg.seeds:  # the worlds first: their forked writers never see the pool's threads
+    # the worlds and their scoring caches first: their forked writers never see the evaluation pool's threads
+    splits = ["navtest"] + (["navtrain"] if any(run.kind == "rft" for run in runs.values()) else [])
+    for seed in cfg.seeds:
         write_world_stage(replace(cfg.demo, seed=seed), out / f"seed-{seed}" / "data")
+        scoring_caches_stage(out / f"seed-{seed}" / "data", out / f"seed-{seed}", splits, workers=cfg.demo.workers)
     with contextlib.ExitStack() as stack:  # one pool evaluates every run (its processes start once)
         pool = stack.enter_context(LocalPool(cfg.demo.workers)) if cfg.demo.workers > 1 else None
         for seed in cfg.seeds:
