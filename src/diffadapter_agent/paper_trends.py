@@ -1,11 +1,10 @@
 """`diffadapter-paper-trends`: the paper's studies on the synthetic world with the frozen pretrained mini-VLM.
 
 It first writes, for each seed, a synthetic world of that seed (as `diffadapter-demo --seed S` does) and its
-scoring caches. For each seed it then trains the demo's
-DiffAdapter agent (the reference, "full") and the studies' variants on its navtrain with the demo's recipe,
-evaluates every run on its navtest with `pdms-eval` (one pool of `--workers` processes for all the
-evaluations), and writes a report (Markdown, PNG plots beside it and a
-JSON summary) with the paper's numbers beside ours:
+scoring caches. For each seed it then trains the demo's DiffAdapter agent (the reference, "full") and the
+studies' variants on its navtrain with the demo's recipe, evaluates every run on its navtest with `pdms-eval`
+(one pool of `--workers` processes for all the evaluations), and writes a report (Markdown, PNG plots beside it
+and a JSON summary) with the paper's numbers beside ours:
 
   baseline    the agent, the final-cache baseline (and DiffGRPO) against NAVSIM's ego-status MLP trained on the
               same navtrain: not a paper table, the embedded default's goal (>= 5 PDMS above it, interval > 0)
