@@ -9,6 +9,7 @@ scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks an
 """
 from __future__ import annotations
 
+import gc
 import itertools
 import os
 import sys
@@ -249,7 +250,8 @@ def _run_in_process(job: int, make_worker: tuple, task: LogTask) -> TaskResult:
     previous evaluation's). An agent that cannot be built (bad checkpoint, device, ...) fails every task of its
     evaluation with the same EvaluationError, which the parent reports."""
     if _PROCESS_WORKER.get("job") != job:
-        _PROCESS_WORKER.clear()  # the previous agent is freed before the next one is built
+        _PROCESS_WORKER.clear()
+        gc.collect()  # the previous agent (and, on a GPU, its memory) is freed before the next one is built
         _PROCESS_WORKER["job"] = job
         try:
             _PROCESS_WORKER["worker"] = Worker(*make_worker)
