@@ -185,7 +185,13 @@ def test_json_loads_gives_floats_with_long_fractions_to_orjson(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("json.loads called")
 
+    rng = np.random.default_rng(1)  # long fractions at every scale: orjson must round them as Python does
+    digits = ["".join(rng.choice(list("0123456789"), int(n))) for n in rng.integers(19, 80, 500)]
+    numbers = "[" + ",".join(f"{int(i)}.{d}e{int(e)}" for i, d, e in
+                             zip(rng.integers(0, 1000, 500), digits, rng.integers(-330, 300, 500))) + "]"
+    long_fractions = json.loads(numbers)
     monkeypatch.setattr(scenario_module.json, "loads", refuse)
     assert json_loads(text) == expected
+    assert [repr(v) for v in json_loads(numbers)] == [repr(v) for v in long_fractions]
     with pytest.raises(AssertionError, match="json.loads called"):  # a 19-digit integer still goes to json
         json_loads('{"n": 1234567890123456789}')
