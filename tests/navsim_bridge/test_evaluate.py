@@ -117,6 +117,22 @@ def test_one_pool_runs_several_evaluations_in_the_same_processes(world, cv_run, 
     assert key(cv.rows) == key(first.rows) and key(again.rows) == key(replay.rows)
 
 
+def test_eval_pool_benchmark_runs_both_ways(world, cv_run, tmp_path):
+    """Keeps benchmarks/bench_eval_pool.py from rotting: one round each way on the session's world (no timing is
+    checked); the two ways give the same rows."""
+    import importlib.util
+
+    pytest.importorskip("torch")
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_eval_pool.py"
+    spec = importlib.util.spec_from_file_location("bench_eval_pool", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    exp = Path(cv_run[0].exp_root)
+    _, own = bench._round(world, exp, tmp_path / "own", workers=2, shared=False)
+    _, shared = bench._round(world, exp, tmp_path / "shared", workers=2, shared=True)
+    assert own == shared and set(own) == set(bench.AGENTS) and all(len(r) == 6 for r in own.values())
+
+
 def test_a_worker_limits_the_threads_of_a_torch_its_parent_module_already_imported():
     # a spawned worker re-imports its parent's main module (diffadapter-demo's imports torch) before the pool's
     # initializer runs: OMP_NUM_THREADS alone came too late, and two workers ran two threads each on two cores
