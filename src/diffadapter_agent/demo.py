@@ -27,7 +27,6 @@ scenes (no logs held out for a validation loss).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -43,7 +42,7 @@ import torch
 
 from navsim_bridge.cache.runner import build_split_cache
 from navsim_bridge.compare import Margin, paired_log_bootstrap, read_scores, split_logs
-from navsim_bridge.eval_workers import LocalPool
+from navsim_bridge.eval_workers import shared_pool
 from navsim_bridge.evaluate import EvalConfig, evaluate, format_summary_table
 from navsim_bridge.paths import resolve_paths
 from navsim_bridge.scenes import load_split
@@ -327,8 +326,7 @@ def evaluate_stage(cfg: DemoConfig, data_root: Path, exp_root: Path, checkpoints
     """pdms-eval on navtest of every agent; with `workers` >= 2 one pool of that many processes runs them all, one
     agent after the other (each process starts and imports torch once, not once per agent)."""
     summaries, pictures, csvs = {}, [], {}
-    with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(LocalPool(cfg.workers)) if cfg.workers > 1 else None
+    with shared_pool(cfg.workers) as pool:
         for name, agent in AGENTS:
             if name in TRAINED and name not in checkpoints:
                 continue

@@ -28,7 +28,6 @@ reference) is trained once.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import json
 import math
@@ -43,7 +42,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 from pdms.atomic_files import atomic_path, atomic_write_text
 
 from navsim_bridge.compare import pooled, read_scores, split_logs
-from navsim_bridge.eval_workers import LocalPool
+from navsim_bridge.eval_workers import shared_pool
 
 from .demo import (DemoConfig, DiffGRPORecipe, resolve_backbone, scoring_caches_stage, train_agent_stage,
                    train_mlp_stage, write_world_stage)
@@ -477,8 +476,7 @@ def run_trends(cfg: TrendsConfig) -> dict:
     for seed in cfg.seeds:
         write_world_stage(replace(cfg.demo, seed=seed), out / f"seed-{seed}" / "data")
         scoring_caches_stage(out / f"seed-{seed}" / "data", out / f"seed-{seed}", splits, workers=cfg.demo.workers)
-    with contextlib.ExitStack() as stack:  # one pool evaluates every run (its processes start once)
-        pool = stack.enter_context(LocalPool(cfg.demo.workers)) if cfg.demo.workers > 1 else None
+    with shared_pool(cfg.demo.workers) as pool:  # one pool evaluates every run (its processes start once)
         for seed in cfg.seeds:
             seed_dir = out / f"seed-{seed}"
             results[seed] = {}

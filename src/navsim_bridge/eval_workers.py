@@ -9,6 +9,7 @@ scene never ends a run. The driver, `navsim_bridge.evaluate`, plans the tasks an
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import itertools
 import os
@@ -17,7 +18,7 @@ import time
 import traceback
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -296,7 +297,6 @@ class LocalPool:
 
         if workers < 1:
             raise EvaluationError(f"workers must be >= 1, got {workers}")
-        self.workers = workers
         threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // workers)
         self._executor = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                              initializer=_init_process, initargs=(threads, tuple(gpus), os.getpid()))
@@ -324,6 +324,17 @@ class LocalPool:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def shared_pool(workers: int, gpus: tuple[str, ...] = ()) -> Iterator[LocalPool | None]:
+    """A `LocalPool` of `workers` processes for several evaluations, closed on leaving; None for one worker (each
+    evaluation then runs in this process, as `evaluate` does with `workers=1`)."""
+    if workers <= 1:
+        yield None
+        return
+    with LocalPool(workers, gpus) as pool:
+        yield pool
 
 
 def iter_local(tasks: Sequence[LogTask], make_worker: tuple, workers: int,
